@@ -1,0 +1,190 @@
+"""Named training configs and command-line overrides.
+
+Launch: `python -m experiments.train --config NAME [field=value ...]`.
+
+- `debug`: tiny PanoVLA on a fixed synthetic set; runs on a CPU in about a minute, and the loss
+  falls. `debug_<method>` is the same for each of the five methods.
+- `<method>`: full size (Gemma-2B VLM, Gemma-300M action expert, SigLIP So400m/14, 100M
+  panorama expert for PanoVLA), the paper's recipe: AdamW, clip 1.0, 5K warmup to 5e-5,
+  30K steps, bf16, 64 per device, LM and panorama encoder frozen. Set data.dataset=DIR.
+- `<method>_<task>`: the same, fine-tuned per task on `data/<task>` (the paper trains one
+  policy per task).
+- `panovla_<size>_<task>` and `panovla_siglip_<size>_<task>`: the expert-size ablation grid of
+  Table II (sizes 50m, 100m, 200m, 300m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+
+from panovla_jax.models.panovla import METHODS, ModelConfig
+from panovla_jax.training.config import DataConfig, TrainConfig
+from panovla_jax.training.optimizer import OptimizerConfig
+
+TASKS = ("move_pen", "move_block", "open_curtain", "wipe_table")
+PANO_EXPERT_SIZES = ("50m", "100m", "200m", "300m")
+
+
+class ConfigError(ValueError):
+    """A config name, field or value that cannot be used; the message says which."""
+
+
+TINY_MODEL = ModelConfig(
+    method="panovla",
+    vlm_variant="tiny_vlm",
+    action_expert_variant="tiny_action",
+    pano_expert_variant="tiny_pano",
+    siglip_variant="tiny/14",
+    pano_encoder_variant="tiny",
+    vocab_size=512,
+    action_horizon=8,
+    max_token_len=48,
+    image_size=(28, 28),
+    pano_size=(16, 32),
+    pano_token_grid=(2, 4),
+    adapter_hidden=32,
+    dtype="float32",
+    remat=False,
+)
+
+
+def _debug(method: str) -> TrainConfig:
+    return TrainConfig(
+        name="debug" if method == "panovla" else f"debug_{method}",
+        model=dataclasses.replace(TINY_MODEL, method=method),
+        data=DataConfig(source="synthetic", num_workers=0, augment=False, synthetic_size=16),
+        optimizer=OptimizerConfig(peak_lr=3e-3, warmup_steps=20),
+        batch_size_per_device=8,
+        num_train_steps=300,
+        save_every=100,
+        log_every=25,
+        frozen_dtype="",
+    )
+
+
+def _full(method: str, task: str | None = None, pano_size: str = "100m") -> TrainConfig:
+    name = method if task is None else f"{method}_{task}"
+    if task is not None and pano_size != "100m":
+        name = f"{method}_{pano_size}_{task}"
+    return TrainConfig(
+        name=name,
+        model=ModelConfig(method=method, pano_expert_variant=f"pano_{pano_size}"),
+        data=DataConfig(dataset=f"data/{task}" if task else ""),
+    )
+
+
+def _build_registry() -> dict[str, typing.Callable[[], TrainConfig]]:
+    reg: dict[str, typing.Callable[[], TrainConfig]] = {"debug": lambda: _debug("panovla")}
+    for m in METHODS:
+        reg[f"debug_{m}"] = lambda m=m: _debug(m)
+        reg[m] = lambda m=m: _full(m)
+        for t in TASKS:
+            reg[f"{m}_{t}"] = lambda m=m, t=t: _full(m, t)
+    for m in ("panovla", "panovla_siglip"):
+        for size in PANO_EXPERT_SIZES:
+            for t in TASKS:
+                reg[f"{m}_{size}_{t}"] = lambda m=m, s=size, t=t: _full(m, t, s)
+    return reg
+
+
+REGISTRY = _build_registry()
+
+
+def get_config(name: str) -> TrainConfig:
+    if name not in REGISTRY:
+        close = [n for n in REGISTRY if name.split("_")[0] in n][:8]
+        hint = f"; similar: {', '.join(close)}" if close else ""
+        raise ConfigError(f"unknown config {name!r}{hint}. `--list` shows all {len(REGISTRY)}")
+    return REGISTRY[name]()
+
+
+def _convert(value: str, tp, path: str):
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value.lower() in ("none", "null"):
+            return None
+        return _convert(value, args[0], path)
+    if tp is bool:
+        if value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{path}: expected true/false, got {value!r}")
+    if tp in (int, float):
+        try:
+            return tp(value)
+        except ValueError:
+            raise ConfigError(f"{path}: expected {tp.__name__}, got {value!r}") from None
+    if tp is str:
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        items = [v for v in value.strip("()[] ").split(",") if v.strip()]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v.strip(), args[0], path) for v in items)
+        if len(items) != len(args):
+            raise ConfigError(f"{path}: expected {len(args)} comma-separated values, got {value!r}")
+        return tuple(_convert(v.strip(), a, path) for v, a in zip(items, args))
+    raise ConfigError(f"{path}: cannot set a field of type {tp} from the command line")
+
+
+def _set(cfg, keys: list[str], value: str, path: str):
+    if not dataclasses.is_dataclass(cfg):
+        raise ConfigError(f"{path}: {'.'.join(keys)} is not a config section")
+    hints = typing.get_type_hints(type(cfg))
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    key = keys[0]
+    if key not in fields:
+        raise ConfigError(
+            f"unknown field {path!r}; {type(cfg).__name__} has: {', '.join(sorted(fields))}"
+        )
+    if len(keys) == 1:
+        new = _convert(value, hints[key], path)
+    else:
+        new = _set(getattr(cfg, key), keys[1:], value, path)
+    try:
+        return dataclasses.replace(cfg, **{key: new})
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"{path}={value}: {e}") from None
+
+
+def apply_overrides(cfg: TrainConfig, overrides: typing.Sequence[str]) -> TrainConfig:
+    """`a.b=value` strings applied in order; errors name the field and the value."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form field=value")
+        path, value = item.split("=", 1)
+        cfg = _set(cfg, path.strip().split("."), value.strip(), path.strip())
+    return cfg
+
+
+def from_json(text: str) -> TrainConfig:
+    """Rebuild a config saved with TrainConfig.to_json (checkpoints, config files)."""
+    raw = json.loads(text)
+
+    def build(cls, data):
+        hints = typing.get_type_hints(cls)
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in data:
+                continue
+            v = data[f.name]
+            tp = hints[f.name]
+            if dataclasses.is_dataclass(tp):
+                v = build(tp, v)
+            elif typing.get_origin(tp) is tuple and v is not None:
+                v = tuple(v)
+            kwargs[f.name] = v
+        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ConfigError(f"{cls.__name__}: unknown field(s) {', '.join(sorted(unknown))}")
+        return cls(**kwargs)
+
+    try:
+        return build(TrainConfig, raw)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"config file: {e}") from None

@@ -1,0 +1,204 @@
+"""Train a policy: `python -m experiments.train --config NAME [field=value ...]`.
+
+NAME is a registered config (`--list` shows them; `debug` runs on a CPU in about a minute) or
+a JSON file written by an earlier run (`<run_dir>/run.json` holds one under "config").
+The resolved config is printed and saved with every checkpoint. A run directory that already
+holds this run resumes from its newest checkpoint; one of a different run is refused unless
+`overwrite=true`. Several hosts: start one process per host with `--multihost` (and the usual
+JAX coordinator environment); each host reads its own share of the data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from experiments import configs
+from panovla_jax.training import checkpoint, freeze, sharding
+from panovla_jax.training import trainer as trainer_lib
+from panovla_jax.training.config import TrainConfig
+from panovla_jax.training.synthetic import SyntheticSource
+
+log = logging.getLogger("train")
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced NaN/Inf; the message names the step and the last good checkpoint."""
+
+
+def load_config(name_or_file: str, overrides: list[str]) -> TrainConfig:
+    path = Path(name_or_file)
+    if path.suffix == ".json" and path.exists():
+        raw = json.loads(path.read_text())
+        cfg = configs.from_json(json.dumps(raw.get("config", raw)))
+    else:
+        cfg = configs.get_config(name_or_file)
+    return configs.apply_overrides(cfg, overrides)
+
+
+def make_data(cfg: TrainConfig, local_batch_size: int):
+    """The batch iterator for this host, with get_state/set_state; and the norm stats."""
+    if cfg.data.source == "synthetic":
+        return SyntheticSource(cfg.model, local_batch_size, cfg.data.synthetic_size, cfg.seed), None
+    if cfg.data.source != "dataset":
+        raise configs.ConfigError(
+            f"data.source must be 'dataset' or 'synthetic', got {cfg.data.source!r}"
+        )
+    from data_pipeline import loader as loader_lib
+
+    return loader_lib.loader_for_training(cfg, local_batch_size)
+
+
+def run(cfg: TrainConfig, *, progress: bool = True, max_steps: int | None = None) -> dict:
+    """Train until cfg.num_train_steps (or until `max_steps` in this call, for tests)."""
+    trainer = trainer_lib.build(cfg)
+    config_json = cfg.to_json()
+    run_dir = Path(cfg.run_dir)
+    resuming = checkpoint.claim_run_dir(run_dir, config_json, overwrite=cfg.overwrite)
+    mngr = checkpoint.manager(run_dir / "checkpoints", keep=cfg.keep)
+    data, norm_stats = make_data(cfg, trainer.local_batch_size)
+
+    start = checkpoint.latest_step(run_dir / "checkpoints") if resuming else None
+    if start is not None:
+        abstract = trainer.abstract_state()
+        abstract_params = jax.tree.map(
+            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+            abstract.params,
+            trainer.state_shardings.params,
+        )
+        abstract_opt = jax.tree.map(
+            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+            abstract.opt_state,
+            trainer.state_shardings.opt_state,
+        )
+        params, opt_state, meta = checkpoint.restore(mngr, start, abstract_params, abstract_opt)
+        fresh = trainer.init_state()
+        trainable, frozen = freeze.partition(params, cfg.frozen)
+        state = fresh.replace(
+            step=jax.numpy.asarray(meta["step"], jax.numpy.int32),
+            trainable=trainable,
+            frozen=jax.tree.map(lambda a, b: a.astype(b.dtype), frozen, fresh.frozen),
+            opt_state=opt_state,
+        )
+        data.set_state(meta["loader_state"])
+        print(f"resumed {run_dir} at step {start}", flush=True)
+    else:
+        state = trainer.init_state()
+    step = int(state.step)
+    print(f"config {cfg.name}:\n{config_json}", flush=True)
+    print(trainer_lib.parameter_overview(state), flush=True)
+
+    metrics_file = open(run_dir / "metrics.jsonl", "a")
+    tb = _tensorboard(run_dir)
+    end = cfg.num_train_steps if max_steps is None else min(cfg.num_train_steps, step + max_steps)
+    last_saved = start
+    history = []
+    bar = tqdm(total=end, initial=step, disable=not progress, desc=cfg.name, dynamic_ncols=True)
+    t0 = time.time()
+    try:
+        while step < end:
+            batch = sharding.to_global_batch(next(data), trainer.mesh)
+            state, metrics = trainer.step_fn(state, batch)
+            step += 1
+            metrics = jax.device_get(metrics)
+            if not bool(metrics["finite"]):
+                mngr.wait_until_finished()
+                raise NonFiniteLossError(
+                    f"non-finite loss ({float(metrics['loss'])}) or gradient at step {step}; "
+                    f"stopped. Last good checkpoint: "
+                    f"{'step ' + str(last_saved) if last_saved is not None else 'none'} in "
+                    f"{run_dir / 'checkpoints'}"
+                )
+            loss = float(metrics["loss"])
+            history.append(loss)
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4f}")
+            if step % cfg.log_every == 0 or step == end:
+                record = {
+                    "step": step,
+                    "loss": loss,
+                    "grad_norm": float(metrics["grad_norm"]),
+                    "param_norm": float(metrics["param_norm"]),
+                    "steps_per_s": cfg.log_every / max(time.time() - t0, 1e-9),
+                }
+                t0 = time.time()
+                metrics_file.write(json.dumps(record) + "\n")
+                metrics_file.flush()
+                if tb is not None:
+                    for k, v in record.items():
+                        if k != "step":
+                            tb.add_scalar(f"train/{k}", v, step)
+                if not progress:
+                    print(json.dumps(record), flush=True)
+            if step % cfg.save_every == 0 or step == cfg.num_train_steps:
+                meta = {
+                    "step": step,
+                    "config": json.loads(config_json),
+                    "norm_stats": norm_stats,
+                    "loader_state": data.get_state(),
+                }
+                checkpoint.save(mngr, step, state.params, state.opt_state, meta)
+                last_saved = step
+    finally:
+        bar.close()
+        mngr.wait_until_finished()
+        metrics_file.close()
+        if tb is not None:
+            tb.close()
+    return {"step": step, "losses": history, "run_dir": str(run_dir)}
+
+
+def _tensorboard(run_dir: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard")) if jax.process_index() == 0 else None
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", help="registered config name or a config JSON file")
+    parser.add_argument("overrides", nargs="*", help="field=value overrides")
+    parser.add_argument("--list", action="store_true", help="list registered configs")
+    parser.add_argument("--multihost", action="store_true", help="jax.distributed.initialize()")
+    parser.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.list:
+        print("\n".join(sorted(configs.REGISTRY)))
+        return 0
+    if not args.config:
+        parser.error("--config is required (see --list)")
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except configs.ConfigError as e:
+        print(f"config error: {e}", file=sys.stderr)
+        return 2
+    if args.multihost:
+        jax.distributed.initialize()
+    try:
+        result = run(cfg, progress=not args.no_progress)
+    except (NonFiniteLossError, checkpoint.RunMismatchError, configs.ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    losses = result["losses"]
+    if losses:
+        k = max(1, len(losses) // 10)
+        print(
+            f"loss: first {np.mean(losses[:k]):.4f} → last {np.mean(losses[-k:]):.4f} "
+            f"over {len(losses)} steps; checkpoints in {result['run_dir']}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

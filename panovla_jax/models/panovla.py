@@ -1,0 +1,414 @@
+"""PanoVLA and the paper's three π0.5 baselines as configurations of one model.
+
+The token sequence, in logical order, is up to three blocks:
+
+  prefix  SigLIP tokens of the local views (plus, for the baselines, of a panorama image) and
+          the π0.5 prompt with the discretised state; one bidirectional block (VLM expert).
+  pano    PanoVLA only: panorama tokens from the panorama encoder (or SigLIP) through the token
+          adapter; a new block that sees the prefix, unseen by it (panorama expert).
+  suffix  the H noisy action tokens, time-conditioned through adaptive RMSNorm; a new block
+          that sees everything before it (action expert).
+
+Expert indices follow the public π0.5 parameter tree: 0 = VLM, 1 = action expert, 2 = panorama
+expert. The Gemma module concatenates the present experts' tokens in expert order, so in a
+single training pass the physical order is [prefix, suffix, pano]; masks and RoPE positions are
+computed in logical order and permuted, which attention is indifferent to.
+
+At inference the prefix and the panorama block are run once into the KV cache; each Euler step
+of the flow runs the action expert alone against it.
+
+Axis letters: b batch, n cameras, t tokens, d width, H action horizon, A padded action dim.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from panovla_jax import embodiment, spherical
+from panovla_jax.models import gemma, pano_encoder, siglip
+from panovla_jax.models.observation import Observation, fake_observation
+
+METHODS = ("pi05", "pi05_pano", "pi05_stacked_pano", "panovla", "panovla_siglip")
+# Methods that feed the panorama through a dedicated panorama expert (a third block).
+PANO_EXPERT_METHODS = ("panovla", "panovla_siglip")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of one model; `method` picks which of the paper's rows it is."""
+
+    method: str = "panovla"  # one of METHODS
+    vlm_variant: str = "gemma_2b"  # gemma.VARIANTS name of the VLM expert
+    action_expert_variant: str = "gemma_300m"  # gemma.VARIANTS name of the action expert
+    pano_expert_variant: str = "pano_100m"  # gemma.VARIANTS name of the panorama expert
+    siglip_variant: str = "So400m/14"  # siglip variant for the local views
+    pano_encoder_variant: str = "base"  # pano_encoder variant (panovla only)
+    vocab_size: int = gemma.PALIGEMMA_VOCAB_SIZE  # token vocabulary of the VLM embedder
+    action_dim: int = 32  # padded action/state width, as in the public π0.5
+    real_action_dim: int = embodiment.ACTION_DIM  # leading dims that carry data (17)
+    action_horizon: int = 32  # H: actions per predicted chunk
+    max_token_len: int = 200  # prompt length L
+    image_size: tuple[int, int] = (224, 224)  # SigLIP input (rows, cols)
+    pano_size: tuple[int, int] = (256, 512)  # ERP input (rows, cols = 2 * rows)
+    pano_token_grid: tuple[int, int] = (8, 16)  # adapter's pooled grid: N_p = rows * cols
+    adapter_hidden: int = 1024  # hidden width of the token adapter MLP
+    dtype: str = "bfloat16"  # compute dtype; parameters stay float32
+    remat: bool = True  # rematerialise scanned layers in the backward pass
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+        if self.pano_size[1] != 2 * self.pano_size[0]:
+            raise ValueError(f"pano_size must be (H, 2H), got {self.pano_size}")
+        if not 0 < self.real_action_dim <= self.action_dim:
+            raise ValueError(
+                f"real_action_dim {self.real_action_dim} must be in 1..action_dim "
+                f"({self.action_dim})"
+            )
+
+    @property
+    def uses_pano_expert(self) -> bool:
+        return self.method in PANO_EXPERT_METHODS
+
+    @property
+    def num_pano_tokens(self) -> int:
+        return self.pano_token_grid[0] * self.pano_token_grid[1]
+
+    def expert_configs(self) -> list[gemma.GemmaConfig]:
+        """Expert configs in parameter order: VLM, action, [panorama]."""
+        experts = [
+            gemma.get_config(self.vlm_variant),
+            gemma.get_config(self.action_expert_variant),
+        ]
+        if self.uses_pano_expert:
+            experts.append(gemma.get_config(self.pano_expert_variant))
+        return experts
+
+    def fake_observation(self, batch_size: int, rng: jax.Array | None = None) -> Observation:
+        return fake_observation(
+            batch_size,
+            image_size=self.image_size,
+            pano_size=self.pano_size,
+            action_dim=self.action_dim,
+            max_token_len=self.max_token_len,
+            vocab_size=self.vocab_size,
+            rng=rng,
+        )
+
+    def fake_actions(self, batch_size: int, rng: jax.Array | None = None) -> jax.Array:
+        rng = jax.random.key(1) if rng is None else rng
+        shape = (batch_size, self.action_horizon, self.action_dim)
+        return jax.random.uniform(rng, shape, minval=-1.0, maxval=1.0)
+
+
+def resize_with_pad(images: jax.Array, out_h: int, out_w: int) -> jax.Array:
+    """[b, v, w, c] → [b, out_h, out_w, c], aspect kept, padded with -1 (black in [-1, 1])."""
+    b, h, w, c = images.shape
+    scale = min(out_h / h, out_w / w)
+    new_h, new_w = max(1, round(h * scale)), max(1, round(w * scale))
+    resized = jax.image.resize(images, (b, new_h, new_w, c), method="bilinear")
+    top, left = (out_h - new_h) // 2, (out_w - new_w) // 2
+    return jnp.pad(
+        resized,
+        ((0, 0), (top, out_h - new_h - top), (left, out_w - new_w - left), (0, 0)),
+        constant_values=-1.0,
+    )
+
+
+def posemb_sincos(t: jax.Array, width: int, min_period: float, max_period: float) -> jax.Array:
+    """Sine-cosine embedding of flow time t [b] → [b, width]."""
+    fraction = jnp.linspace(0.0, 1.0, width // 2)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = t[:, None].astype(jnp.float32) / period[None, :] * 2 * math.pi
+    return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
+
+
+class PaliGemma(nn.Module):
+    """The VLM side, named as in the public tree: `llm` (all experts) and `img` (SigLIP)."""
+
+    config: ModelConfig
+
+    def setup(self):
+        cfg = self.config
+        experts = cfg.expert_configs()
+        self.llm = gemma.Module(
+            configs=experts,
+            adarms=[False, True] + [False] * (len(experts) - 2),
+            vocab_size=cfg.vocab_size,
+            embed_dtype=cfg.dtype,
+            remat=cfg.remat,
+        )
+        self.img = siglip.Module(
+            variant=cfg.siglip_variant, num_classes=experts[0].width, dtype_mm=cfg.dtype
+        )
+
+
+class PanoVLA(nn.Module):
+    """All five methods; `config.method` decides which blocks exist and what feeds them."""
+
+    config: ModelConfig
+
+    def setup(self):
+        cfg = self.config
+        experts = cfg.expert_configs()
+        action_width = experts[1].width
+        self.PaliGemma = PaliGemma(cfg)
+        self.action_in_proj = nn.Dense(action_width)
+        self.action_out_proj = nn.Dense(cfg.action_dim)
+        self.time_mlp_in = nn.Dense(action_width)
+        self.time_mlp_out = nn.Dense(action_width)
+        if cfg.method == "panovla":
+            self.pano_encoder = pano_encoder.PanoEncoder(
+                pano_encoder.get_config(cfg.pano_encoder_variant)
+            )
+        if cfg.uses_pano_expert:
+            self.pano_adapter = pano_encoder.PanoTokenAdapter(
+                grid=cfg.pano_token_grid, width=experts[2].width, hidden=cfg.adapter_hidden
+            )
+
+    # ----------------------------------------------------------------- blocks
+    def _siglip(self, images: jax.Array) -> jax.Array:
+        """[b, n, v, w, 3] → [b, n, t, d] SigLIP tokens of n images each."""
+        b, n = images.shape[:2]
+        tokens, _ = self.PaliGemma.img(images.reshape(b * n, *images.shape[2:]))
+        return tokens.reshape(b, n, *tokens.shape[1:])
+
+    def _prefix_images(self, obs: Observation) -> tuple[jax.Array, jax.Array]:
+        """Images the VLM sees and their masks: [b, n, v, w, 3], [b, n]."""
+        cfg = self.config
+        images = [obs.images[c] for c in embodiment.LOCAL_CAMERAS]
+        masks = [obs.image_masks[c] for c in embodiment.LOCAL_CAMERAS]
+        if cfg.method == "pi05_pano":
+            images.append(resize_with_pad(obs.pano, *cfg.image_size))
+            masks.append(obs.pano_mask)
+        elif cfg.method == "pi05_stacked_pano":
+            view_h, view_w = cfg.image_size
+            stacked = jax.vmap(lambda e: spherical.stacked_pano(e, view_h, view_w, xp=jnp))(
+                obs.pano
+            )
+            images.append(resize_with_pad(stacked, *cfg.image_size))
+            masks.append(obs.pano_mask)
+        return jnp.stack(images, axis=1), jnp.stack(masks, axis=1)
+
+    def embed_prefix(self, obs: Observation):
+        """→ tokens [b, t, d_vlm], input_mask [b, t], ar_mask [t]."""
+        images, image_masks = self._prefix_images(obs)
+        img_tokens = self._siglip(images)  # [b, n, t_img, d]
+        b, n, t_img, d = img_tokens.shape
+        img_tokens = img_tokens.reshape(b, n * t_img, d)
+        img_mask = jnp.repeat(image_masks, t_img, axis=1)
+        txt_tokens = self.PaliGemma.llm.embed(obs.tokenized_prompt)
+        tokens = jnp.concatenate([img_tokens.astype(txt_tokens.dtype), txt_tokens], axis=1)
+        input_mask = jnp.concatenate([img_mask, obs.tokenized_prompt_mask], axis=1)
+        ar_mask = jnp.zeros((tokens.shape[1],), bool)
+        return tokens, input_mask, ar_mask
+
+    def embed_pano(self, obs: Observation):
+        """→ tokens [b, N_p, d_pano], input_mask [b, N_p], ar_mask [N_p] (PanoVLA only)."""
+        cfg = self.config
+        if cfg.method == "panovla":
+            features, _ = self.pano_encoder(obs.pano)  # [b, hf, wf, c]
+        else:
+            # SigLIP as the panorama encoder: the ERP's two square halves side by side.
+            p = obs.pano.shape[1]
+            halves = jnp.stack([obs.pano[:, :, :p], obs.pano[:, :, p:]], axis=1)
+            b = halves.shape[0]
+            halves = jax.image.resize(halves, (b, 2, *cfg.image_size, 3), method="bilinear")
+            tokens = self._siglip(halves)  # [b, 2, t, d]
+            g = int(round(math.sqrt(tokens.shape[2])))
+            grid = tokens.reshape(b, 2, g, g, -1)
+            features = jnp.concatenate([grid[:, 0], grid[:, 1]], axis=2)  # [b, g, 2g, d]
+        tokens = self.pano_adapter(features)
+        n = tokens.shape[1]
+        input_mask = jnp.broadcast_to(obs.pano_mask[:, None], (tokens.shape[0], n))
+        ar_mask = jnp.arange(n) == 0
+        return tokens, input_mask, ar_mask
+
+    def embed_suffix(self, noisy_actions: jax.Array, time: jax.Array):
+        """x_t [b, H, A], t [b] → tokens [b, H, d_act], input_mask, ar_mask [H], cond [b, d_act]."""
+        width = self.config.expert_configs()[1].width
+        tokens = self.action_in_proj(noisy_actions)
+        cond = posemb_sincos(time, width, min_period=4e-3, max_period=4.0)
+        cond = nn.swish(self.time_mlp_in(cond))
+        cond = nn.swish(self.time_mlp_out(cond))
+        b, h = noisy_actions.shape[:2]
+        input_mask = jnp.ones((b, h), bool)
+        ar_mask = jnp.arange(h) == 0
+        return tokens, input_mask, ar_mask, cond
+
+    def llm(self, embedded, positions, mask, adarms_cond, kv_cache=None):
+        return self.PaliGemma.llm(
+            embedded, positions, mask, adarms_cond=adarms_cond, kv_cache=kv_cache
+        )
+
+    def project_actions(self, suffix_out: jax.Array) -> jax.Array:
+        """[b, H, d_act] → predicted velocity [b, H, A] in float32."""
+        return self.action_out_proj(suffix_out.astype(jnp.float32))
+
+    # ---------------------------------------------------------- full forward
+    def __call__(self, obs: Observation, noisy_actions: jax.Array, time: jax.Array) -> jax.Array:
+        """One pass over every block (training): predicted velocity [b, H, A]."""
+        dtype = jnp.dtype(self.config.dtype)
+        prefix, prefix_mask, prefix_ar = self.embed_prefix(obs)
+        suffix, suffix_mask, suffix_ar, cond = self.embed_suffix(noisy_actions, time)
+        blocks = [(prefix, prefix_mask, prefix_ar)]
+        if self.config.uses_pano_expert:
+            blocks.append(self.embed_pano(obs))
+        blocks.append((suffix, suffix_mask, suffix_ar))
+        input_mask = jnp.concatenate([m for _, m, _ in blocks], axis=1)
+        ar_mask = jnp.concatenate([a for _, _, a in blocks], axis=0)
+        mask = gemma.make_attn_mask(input_mask, ar_mask)  # [b, T, T], logical order
+        positions = gemma.positions_from_mask(input_mask)  # [b, T]
+
+        # Permute logical [prefix, (pano), suffix] into expert order [prefix, suffix, (pano)].
+        lengths = [blk[0].shape[1] for blk in blocks]
+        starts = [sum(lengths[:i]) for i in range(len(lengths))]
+        ranges = [jnp.arange(s, s + n) for s, n in zip(starts, lengths)]
+        expert_order = [ranges[0], ranges[-1]] + ([ranges[1]] if len(blocks) == 3 else [])
+        perm = jnp.concatenate(expert_order)
+        mask = mask[:, perm][:, :, perm]
+        positions = positions[:, perm]
+
+        embedded = [prefix.astype(dtype), suffix.astype(dtype)]
+        conds = [None, cond]
+        if len(blocks) == 3:
+            embedded.append(blocks[1][0].astype(dtype))
+            conds.append(None)
+        outputs, _ = self.llm(embedded, positions, mask, conds)
+        return self.project_actions(outputs[1])
+
+
+@dataclasses.dataclass(frozen=True)
+class PanoVLAModel:
+    """Functional interface over the Linen module: init, compute_loss, sample_actions."""
+
+    config: ModelConfig
+
+    @property
+    def module(self) -> PanoVLA:
+        return PanoVLA(self.config)
+
+    def init(self, rng: jax.Array, batch_size: int = 1) -> dict:
+        """Fresh float32 parameters (every block of the method)."""
+        obs = self.config.fake_observation(batch_size)
+        actions = self.config.fake_actions(batch_size)
+        time = jnp.full((batch_size,), 0.5)
+        return self.module.init(rng, obs, actions, time)["params"]
+
+    def param_shapes(self) -> dict:
+        """Parameter shapes without allocating (jax.ShapeDtypeStruct leaves)."""
+        return jax.eval_shape(lambda r: self.init(r), jax.random.key(0))
+
+    def compute_loss(
+        self,
+        params: dict,
+        rng: jax.Array,
+        observation: Observation,
+        actions: jax.Array,
+        action_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """Conditional flow-matching loss (scalar), padded dims and steps masked out.
+
+        actions: [b, H, A] normalised, zero-padded; action_mask: [b, H] chunk validity.
+        t ~ Beta(1.5, 1)·0.999 + 0.001, x_t = t·noise + (1 − t)·actions, u = noise − actions.
+        """
+        cfg = self.config
+        noise_rng, time_rng = jax.random.split(rng)
+        b = actions.shape[0]
+        noise = jax.random.normal(noise_rng, actions.shape)
+        time = jax.random.beta(time_rng, 1.5, 1.0, (b,)) * 0.999 + 0.001
+        t = time[:, None, None]
+        x_t = t * noise + (1.0 - t) * actions
+        u_t = noise - actions
+        v_t = self.module.apply({"params": params}, observation, x_t, time)
+        dim_mask = jnp.arange(cfg.action_dim) < cfg.real_action_dim  # [A]
+        step_mask = jnp.ones(actions.shape[:2], bool) if action_mask is None else action_mask
+        mask = (step_mask[:, :, None] & dim_mask[None, None, :]).astype(jnp.float32)
+        sq = jnp.square(v_t - u_t) * mask
+        return jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0)
+
+    def encode_context(self, params: dict, observation: Observation):
+        """Prefix (and panorama block) into the KV cache: (kv_cache, context_mask [b, s])."""
+        module = self.module
+        variables = {"params": params}
+        dtype = jnp.dtype(self.config.dtype)
+
+        def run(mdl: PanoVLA):
+            prefix, prefix_mask, prefix_ar = mdl.embed_prefix(observation)
+            mask = gemma.make_attn_mask(prefix_mask, prefix_ar)
+            positions = gemma.positions_from_mask(prefix_mask)
+            experts = [prefix.astype(dtype), None] + [None] * self.config.uses_pano_expert
+            _, cache = mdl.llm(experts, positions, mask, [None] * len(experts))
+            context_mask = prefix_mask
+            if self.config.uses_pano_expert:
+                pano, pano_mask, pano_ar = mdl.embed_pano(observation)
+                both_mask = jnp.concatenate([prefix_mask, pano_mask], axis=1)
+                both_ar = jnp.concatenate([prefix_ar, pano_ar], axis=0)
+                n = pano.shape[1]
+                mask = gemma.make_attn_mask(both_mask, both_ar)[:, -n:, :]
+                positions = gemma.positions_from_mask(both_mask)[:, -n:]
+                _, cache = mdl.llm(
+                    [None, None, pano.astype(dtype)], positions, mask, [None] * 3, cache
+                )
+                context_mask = both_mask
+            return cache, context_mask
+
+        return nn.apply(run, module)(variables)
+
+    def denoise_step(self, params, kv_cache, context_mask, x_t, time):
+        """Velocity [b, H, A] at x_t, t [b], running the action expert alone on the cache."""
+        dtype = jnp.dtype(self.config.dtype)
+        n_experts = 2 + self.config.uses_pano_expert
+
+        def run(mdl: PanoVLA):
+            suffix, suffix_mask, suffix_ar, cond = mdl.embed_suffix(x_t, time)
+            h = suffix.shape[1]
+            # Suffix tokens see every real context token and their own block.
+            full_mask = jnp.concatenate([context_mask, suffix_mask], axis=1)
+            full_ar = jnp.concatenate(
+                [jnp.zeros((context_mask.shape[1],), bool), suffix_ar], axis=0
+            )
+            mask = gemma.make_attn_mask(full_mask, full_ar)[:, -h:, :]
+            positions = gemma.positions_from_mask(full_mask)[:, -h:]
+            experts = [None, suffix.astype(dtype)] + [None] * (n_experts - 2)
+            conds = [None, cond] + [None] * (n_experts - 2)
+            outputs, _ = mdl.llm(experts, positions, mask, conds, kv_cache)
+            return mdl.project_actions(outputs[1])
+
+        return nn.apply(run, self.module)({"params": params})
+
+    def sample_actions(
+        self, params: dict, rng: jax.Array, observation: Observation, num_steps: int = 10
+    ) -> jax.Array:
+        """Euler integration of the flow from noise at t = 1 to actions at t = 0: [b, H, A]."""
+        cfg = self.config
+        b = observation.batch_size
+        kv_cache, context_mask = self.encode_context(params, observation)
+        x = jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
+        dt = -1.0 / num_steps
+
+        def body(i, x):
+            time = jnp.full((b,), 1.0 + i * dt)
+            v = self.denoise_step(params, kv_cache, context_mask, x, time)
+            return x + dt * v
+
+        return jax.lax.fori_loop(0, num_steps, body, x)
+
+    def sample_actions_uncached(
+        self, params: dict, rng: jax.Array, observation: Observation, num_steps: int = 10
+    ) -> jax.Array:
+        """Reference sampler recomputing the whole sequence at every step (tests only)."""
+        cfg = self.config
+        b = observation.batch_size
+        x = jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
+        dt = -1.0 / num_steps
+        for i in range(num_steps):
+            time = jnp.full((b,), 1.0 + i * dt)
+            v = self.module.apply({"params": params}, observation, x, time)
+            x = x + dt * v
+        return x

@@ -1,0 +1,1 @@
+"""Optimizer, parameter freezing, sharding, train state, the pure train step, checkpoints."""

@@ -1,0 +1,56 @@
+"""The training configuration: one frozen dataclass tree, printed and saved with every run.
+
+Named configs live in `experiments.configs`; command-line overrides change single fields
+(`field=value`, `model.method=pi05`, `optimizer.peak_lr=1e-4`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+from panovla_jax.models.panovla import ModelConfig
+from panovla_jax.training.optimizer import OptimizerConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where batches come from and how they are prepared."""
+
+    source: str = "dataset"  # "dataset" (ArrayRecord shards) or "synthetic" (fixed fake set)
+    dataset: str = ""  # dataset root directory (manifest.json + shards)
+    norm_stats: str = ""  # norm_stats.json; empty = <dataset>/norm_stats.json
+    tokenizer: str = ""  # SentencePiece model file; empty = <dataset>/tokenizer.model
+    num_workers: int = 2  # grain worker processes (0 = in the main process)
+    augment: bool = True  # training augmentations (crop/rotate front, colour jitter)
+    synthetic_size: int = 32  # examples in the synthetic set (source="synthetic")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A training run. Defaults are the paper's recipe (Section V, Training Configuration)."""
+
+    name: str  # registry name; also the default run directory name
+    model: ModelConfig = ModelConfig()  # architecture and method
+    data: DataConfig = DataConfig()  # data source
+    optimizer: OptimizerConfig = OptimizerConfig()  # AdamW, clip, schedule
+    batch_size_per_device: int = 64  # the paper: 64 per GPU
+    num_train_steps: int = 30_000  # the paper: 30K steps
+    seed: int = 0  # params init, flow noise and data order
+    frozen: tuple[str, ...] = ("lm", "pano_encoder")  # freeze.NAMED_FILTERS names or regexes
+    frozen_dtype: str = "bfloat16"  # storage dtype of frozen params ("" keeps float32)
+    fsdp_devices: int = 1  # size of the mesh's fsdp axis (must divide the device count)
+    checkpoint_dir: str = ""  # run directory; empty = runs/<name>
+    save_every: int = 1_000  # steps between checkpoints
+    keep: int = 3  # checkpoints kept
+    log_every: int = 50  # steps between metric lines
+    overwrite: bool = False  # allow replacing a run directory of a different config
+    pretrained: str = ""  # public π0.5 params checkpoint to start from (empty = random init)
+    pano_encoder: str = ""  # pretrained panorama encoder (experiments.pretrain_pano output)
+
+    @property
+    def run_dir(self) -> str:
+        return self.checkpoint_dir or f"runs/{self.name}"
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)

@@ -1,0 +1,121 @@
+"""Building a sharded train state and the jitted step for a config.
+
+Parameters are created directly in their sharded layout (shapes from eval_shape, shardings
+from the FSDP rule), optionally overlaid with public π0.5 weights, then split into trainable
+and frozen parts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import flax.traverse_util
+import jax
+import numpy as np
+import optax
+from jax.sharding import Mesh
+
+from panovla_jax.models import pi05_weights
+from panovla_jax.models.panovla import PanoVLAModel
+from panovla_jax.training import freeze, sharding, train_state
+from panovla_jax.training.config import TrainConfig
+from panovla_jax.training.optimizer import make_optimizer
+from panovla_jax.training.train_step import train_step
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class Trainer:
+    """Everything the loop needs: model, optimizer, mesh, shardings and the jitted step."""
+
+    config: TrainConfig
+    mesh: Mesh
+    model: PanoVLAModel
+    optimizer: optax.GradientTransformation
+    state_shardings: train_state.TrainState
+    step_fn: object  # jitted (state, batch) -> (state, metrics)
+
+    @property
+    def global_batch_size(self) -> int:
+        return self.config.batch_size_per_device * self.mesh.devices.size
+
+    @property
+    def local_batch_size(self) -> int:
+        return self.global_batch_size // jax.process_count()
+
+    def abstract_state(self) -> train_state.TrainState:
+        return jax.eval_shape(self._create, jax.random.key_data(jax.random.key(0)))
+
+    def _create(self, rng_data, params=None):
+        rng = jax.random.wrap_key_data(rng_data)
+        init_rng, state_rng = jax.random.split(rng)
+        if params is None:
+            params = self.model.init(init_rng)
+        return train_state.create(
+            params,
+            self.optimizer,
+            jax.random.key_data(state_rng),
+            frozen_filters=self.config.frozen,
+            frozen_dtype=self.config.frozen_dtype or None,
+        )
+
+    def init_state(self) -> train_state.TrainState:
+        """Fresh state, created in place with its shardings."""
+        rng_data = jax.random.key_data(jax.random.key(self.config.seed))
+        if not self.config.pretrained:
+            return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data)
+        params = jax.device_get(jax.jit(self.model.init)(jax.random.key(self.config.seed)))
+        public = pi05_weights.load_pi05_params(self.config.pretrained)
+        params, kept = pi05_weights.merge_pi05_params(params, public)
+        log.info(
+            "loaded π0.5 weights from %s; %d leaves initialised fresh",
+            self.config.pretrained,
+            len(kept),
+        )
+        return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data, params)
+
+
+def build(config: TrainConfig, devices=None) -> Trainer:
+    mesh = sharding.make_mesh(config.fsdp_devices, devices)
+    sharding.check_batch_divisible(config.batch_size_per_device * mesh.devices.size, mesh)
+    model = PanoVLAModel(config.model)
+    optimizer = make_optimizer(config.optimizer)
+    trainer = Trainer(config, mesh, model, optimizer, None, None)
+    abstract = trainer.abstract_state()
+    trainer.state_shardings = sharding.tree_shardings(mesh, abstract)
+    batch_sharding = sharding.batch_sharding(mesh)
+    trainer.step_fn = jax.jit(
+        lambda state, batch: train_step(model, optimizer, state, batch),
+        in_shardings=(trainer.state_shardings, batch_sharding),
+        out_shardings=(trainer.state_shardings, sharding.replicated(mesh)),
+        donate_argnums=(0,),
+    )
+    return trainer
+
+
+def parameter_overview(state: train_state.TrainState) -> str:
+    """A few lines on what trains and what is frozen (printed at start)."""
+
+    def count(tree):
+        return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
+
+    groups: dict[str, list[int]] = {}
+    for trainable, tree in ((True, state.trainable), (False, state.frozen)):
+        flat = flax.traverse_util.flatten_dict(tree, sep="/")
+        for path, leaf in flat.items():
+            top = path.split("/")[0]
+            if top == "PaliGemma":
+                part = path.split("/")[1]
+                if part == "llm":
+                    part = f"llm expert {freeze.expert_index(path)}"
+                top = f"PaliGemma/{part}"
+            entry = groups.setdefault(top, [0, 0])
+            entry[0 if trainable else 1] += int(np.prod(leaf.shape))
+    lines = [f"{'module':<28}{'trainable':>16}{'frozen':>16}"]
+    for name in sorted(groups):
+        t, f = groups[name]
+        lines.append(f"{name:<28}{t:>16,}{f:>16,}")
+    lines.append(f"{'total':<28}{count(state.trainable):>16,}{count(state.frozen):>16,}")
+    return "\n".join(lines)
