@@ -28,8 +28,17 @@ class RunMismatchError(RuntimeError):
     """The checkpoint directory holds a different run."""
 
 
+# Fields that may change between invocations of the same run: how long it runs, how often it
+# logs and saves, where it lives. Everything else defines the run.
+_NON_IDENTITY_FIELDS = ("num_train_steps", "save_every", "keep", "log_every", "overwrite",
+                        "checkpoint_dir")
+
+
 def fingerprint(config_json: str) -> str:
-    return hashlib.sha256(config_json.encode()).hexdigest()[:16]
+    config = json.loads(config_json)
+    for key in _NON_IDENTITY_FIELDS:
+        config.pop(key, None)
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def claim_run_dir(directory: str | os.PathLike, config_json: str, *, overwrite: bool) -> bool:
