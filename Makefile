@@ -35,8 +35,9 @@ LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 $(LEROBOT_STAMP): pyproject.toml
 	test -x $(LEROBOT_VENV)/bin/python || $(PY) -m venv $(LEROBOT_VENV)
 	$(LEROBOT_VENV)/bin/python -m pip install -q --upgrade pip
-	$(LEROBOT_VENV)/bin/python -m pip install -q 'lerobot==0.4.4' -e '.[dev]'
+	$(LEROBOT_VENV)/bin/python -m pip install -q -e '.[dev,lerobot]'
 	touch $(LEROBOT_STAMP)
 
+# Offline: the test reads only local files; pyav decodes (torchcodec needs system FFmpeg libs).
 test-lerobot: $(LEROBOT_STAMP)
-	$(LEROBOT_VENV)/bin/python -m pytest -q tests/test_data_lerobot_compat.py
+	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -q tests/test_data_lerobot_compat.py

@@ -1,0 +1,287 @@
+"""The training loader: a grain pipeline from a dataset root to model batches.
+
+Pipeline (grain ``MapDataset``, so every position is addressable and resumable):
+
+    FrameSource (random access over all shards)
+      → shuffle(seed)                     global permutation, a different one each epoch
+      → [shard_index::shard_count]        this JAX process's slice of every epoch
+      → repeat(num_epochs)
+      → map / random_map(InputTransform)  decode, chunk, relative, normalise, pad, resize, augment
+      → batch(batch_size)
+      → to_iter_dataset → mp_prefetch(num_workers)
+
+Batching happens before the workers, so each worker produces whole batches and the stream is the
+same for any ``num_workers``; augmentation randomness is derived by grain from (seed, position),
+so a restored iterator reproduces the uninterrupted stream exactly.
+
+Batch structure (B = batch_size, h = action_horizon, D = model_action_dim, L = prompt length)::
+
+    {"observation": {"images": {cam: float32 [B, 224, 224, 3] in [-1, 1]},
+                     "image_masks": {cam: bool [B]},
+                     "pano": float32 [B, H, 2H, 3] in [-1, 1], "pano_mask": bool [B],
+                     "state": float32 [B, D],
+                     "tokenized_prompt": int32 [B, L], "tokenized_prompt_mask": bool [B, L]},
+     "actions": float32 [B, h, D], "action_mask": bool [B, h]}
+
+(the prompt keys are present when a tokenizer is given; "ids" when include_ids is set).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import grain
+import numpy as np
+
+from data_pipeline.manifest import NORM_STATS_NAME
+from data_pipeline.reader import Dataset
+from data_pipeline.transforms import (
+    AugmentConfig,
+    InputTransform,
+    NormStats,
+    Tokenizer,
+    chunk_actions,
+    decode_reduction,
+    load_norm_stats,
+    load_prompt_tokenizer,
+)
+
+TOKENIZER_NAME = "tokenizer.model"  # default SentencePiece model file beside a dataset
+
+
+class FrameSource:
+    """grain random-access source: global record index → raw sample with its action chunk.
+
+    Raw sample: "images" {camera: [h, w, 3] uint8}, "pano" [H, W, 3] uint8, "state" [17],
+    "actions" [horizon, 17] absolute (padded past the episode end), "action_mask" [horizon],
+    "instruction" str, "index" (global record index), "episode_index", "frame_index".
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        action_horizon: int,
+        image_size: tuple[int, int] | None = None,  # model sizes, to decode JPEGs no larger
+        pano_size: tuple[int, int] | None = None,  # than needed (None: full size)
+    ):
+        self._dataset = Dataset(root)
+        self._horizon = action_horizon
+        self._episodes = self._dataset.episodes
+        self._reduce = _decode_reductions(self._dataset, image_size, pano_size)
+
+    def __len__(self) -> int:
+        return self._dataset.num_frames
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        fr = self._dataset.frame(index, reduce=self._reduce)
+        ep = self._episodes[fr["episode_index"]]
+        low = self._dataset.lowdim()
+        episode_actions = low["action"][ep["start"] : ep["start"] + ep["length"]]
+        actions, valid = chunk_actions(episode_actions, fr["frame_index"], self._horizon)
+        return {
+            "images": fr["images"],
+            "pano": fr["pano"],
+            "state": fr["state"],
+            "actions": actions,
+            "action_mask": valid,
+            "instruction": ep["instruction"],
+            "index": index,
+            "episode_index": fr["episode_index"],
+            "frame_index": fr["frame_index"],
+        }
+
+    def __repr__(self) -> str:  # grain prints sources in its debug output
+        return f"FrameSource({self._dataset.root}, horizon={self._horizon})"
+
+
+def _decode_reductions(ds: Dataset, image_size, pano_size) -> dict[str, int]:
+    """Per view, the smallest JPEG decode scale that the model resolution still allows."""
+    out = {}
+    if ds.manifest["image_format"] != "jpeg" or ds.features is None:
+        return out
+    if image_size is not None:
+        for cam, spec in ds.features["images"].items():
+            out[cam] = decode_reduction(tuple(spec["shape"][:2]), image_size, keep_aspect=True)
+    if pano_size is not None:
+        shape = tuple(ds.features["pano"]["shape"][:2])
+        out["pano"] = decode_reduction(shape, pano_size, keep_aspect=False)
+    return out
+
+
+class _Apply(grain.transforms.Map):
+    def __init__(self, transform: InputTransform, include_ids: bool):
+        self._transform = transform
+        self._include_ids = include_ids
+
+    def map(self, raw: dict) -> dict:
+        return _with_ids(self._transform(raw), raw, self._include_ids)
+
+
+class _ApplyRandom(grain.transforms.RandomMap):
+    def __init__(self, transform: InputTransform, include_ids: bool):
+        self._transform = transform
+        self._include_ids = include_ids
+
+    def random_map(self, raw: dict, rng: np.random.Generator) -> dict:
+        return _with_ids(self._transform(raw, rng), raw, self._include_ids)
+
+
+def _with_ids(sample: dict, raw: dict, include_ids: bool) -> dict:
+    if include_ids:
+        sample["ids"] = {
+            "index": np.int64(raw["index"]),
+            "episode_index": np.int64(raw["episode_index"]),
+            "frame_index": np.int64(raw["frame_index"]),
+        }
+    return sample
+
+
+class Loader:
+    """An iterator of batches whose position checkpoints as JSON bytes."""
+
+    def __init__(self, iter_dataset: grain.IterDataset, description: dict):
+        self._iter = iter(iter_dataset)
+        self.description = description  # what the stream is; checked on set_state
+
+    def __iter__(self) -> Loader:
+        return self
+
+    def __next__(self) -> dict:
+        return next(self._iter)
+
+    def get_state(self) -> bytes:
+        """JSON bytes of the position (grain's iterator state) and the pipeline description."""
+        return json.dumps({"pipeline": self.description, "grain": self._iter.get_state()}).encode()
+
+    def set_state(self, state: bytes) -> None:
+        """Continue from a position saved by :meth:`get_state` of an identical pipeline."""
+        obj = json.loads(state)
+        if obj["pipeline"] != self.description:
+            diff = {
+                k: (obj["pipeline"].get(k), v)
+                for k, v in self.description.items()
+                if obj["pipeline"].get(k) != v
+            }
+            raise ValueError(f"loader state is for a different pipeline (saved, now): {diff}")
+        self._iter.set_state(obj["grain"])
+
+    def close(self) -> None:
+        close = getattr(self._iter, "close", None)
+        if close is not None:
+            close()
+
+
+def make_loader(
+    dataset_root: str | os.PathLike,
+    *,
+    batch_size: int,
+    seed: int,
+    norm_stats: dict[str, NormStats] | str | os.PathLike | None = None,
+    image_size: tuple[int, int] = (224, 224),
+    pano_size: tuple[int, int] = (224, 448),
+    action_horizon: int = 32,
+    model_action_dim: int = 32,
+    tokenizer: Tokenizer | None = None,
+    augment: bool = False,
+    num_workers: int = 0,
+    num_threads: int = 2,
+    shard_index: int | None = None,
+    shard_count: int | None = None,
+    num_epochs: int | None = None,
+    include_ids: bool = False,
+) -> Loader:
+    """Batches of one JAX process's shard of a dataset (see the module docstring).
+
+    norm_stats: the stats dict, a path to a norm_stats.json, or None for
+    DATASET/norm_stats.json. shard_index/shard_count default to jax.process_index() /
+    jax.process_count(). num_epochs None repeats forever; a finite count ends the iterator
+    (the last partial batch is dropped). num_threads: threads per process preparing batches.
+    include_ids adds batch["ids"] = {"index", "episode_index", "frame_index"}: int64 [B], for
+    bookkeeping (evaluation, debugging); the model ignores it.
+    """
+    root = Path(dataset_root)
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be in [0, 2**32), got {seed}")
+    if num_workers < 0:
+        raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    if shard_index is None or shard_count is None:
+        import jax
+
+        shard_index = jax.process_index() if shard_index is None else shard_index
+        shard_count = jax.process_count() if shard_count is None else shard_count
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"shard_index {shard_index} not in [0, shard_count={shard_count})")
+    if norm_stats is None or isinstance(norm_stats, str | os.PathLike):
+        norm_stats = load_norm_stats(norm_stats or root / NORM_STATS_NAME)
+
+    transform = InputTransform(
+        norm_stats=norm_stats,
+        image_size=tuple(image_size),
+        pano_size=tuple(pano_size),
+        model_action_dim=model_action_dim,
+        tokenizer=tokenizer,
+        augment=AugmentConfig() if augment else None,
+    )
+    source = FrameSource(root, action_horizon, transform.image_size, transform.pano_size)
+    if len(source) < shard_count:
+        raise ValueError(f"{root}: {len(source)} frames cannot be split over {shard_count} shards")
+    ds = grain.MapDataset.source(source).shuffle(seed=seed)[shard_index::shard_count]
+    ds = ds.repeat(num_epochs)
+    if augment:
+        ds = ds.random_map(_ApplyRandom(transform, include_ids), seed=seed)
+    else:
+        ds = ds.map(_Apply(transform, include_ids))
+    ds = ds.batch(batch_size, drop_remainder=True)
+    it = ds.to_iter_dataset(
+        grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=max(1, num_threads) * 2)
+    )
+    if num_workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
+    description = {
+        "dataset_frames": len(source),
+        "batch_size": batch_size,
+        "seed": seed,
+        "shard_index": shard_index,
+        "shard_count": shard_count,
+        "num_epochs": num_epochs,
+        "action_horizon": action_horizon,
+        "augment": augment,
+        "num_workers": num_workers,
+    }
+    return Loader(it, description)
+
+
+def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, NormStats]]:
+    """The loader of a training config for this JAX process, and the norm stats it uses.
+
+    Reads ``cfg.data`` (dataset, norm_stats, tokenizer, num_workers, augment), ``cfg.model``
+    (image_size, pano_size, action_horizon, action_dim, max_token_len) and ``cfg.seed``.
+    Empty paths default to ``<dataset>/norm_stats.json`` and ``<dataset>/tokenizer.model``.
+    """
+    data, model = cfg.data, cfg.model
+    if not data.dataset:
+        raise ValueError("data.dataset is empty: set it to a dataset root (holding manifest.json)")
+    root = Path(data.dataset)
+    norm_stats = load_norm_stats(
+        Path(data.norm_stats) if data.norm_stats else root / NORM_STATS_NAME
+    )
+    tokenizer_path = Path(data.tokenizer) if data.tokenizer else root / TOKENIZER_NAME
+    loader = make_loader(
+        root,
+        batch_size=local_batch_size,
+        seed=cfg.seed,
+        norm_stats=norm_stats,
+        image_size=tuple(model.image_size),
+        pano_size=tuple(model.pano_size),
+        action_horizon=model.action_horizon,
+        model_action_dim=model.action_dim,
+        tokenizer=load_prompt_tokenizer(tokenizer_path, model.max_token_len),
+        augment=data.augment,
+        num_workers=data.num_workers,
+    )
+    return loader, norm_stats

@@ -1,0 +1,267 @@
+"""The grain loader: batch structure, exact resume in a fresh process, sharding, workers."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from data_pipeline import DatasetWriter
+from data_pipeline.loader import make_loader
+from data_pipeline.synthetic import synthetic_episode
+from panovla_jax import embodiment
+
+IMG, PANO = (32, 32), (16, 32)
+COMMON = dict(image_size=IMG, pano_size=PANO, action_horizon=8, model_action_dim=32)
+
+# Run in fresh interpreters: the loader's state must carry everything a restart needs.
+WORKER = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np
+    from data_pipeline.loader import make_loader
+
+    args = json.loads(sys.argv[1])
+    loader = make_loader(args.pop("root"), **args.pop("loader"))
+    if args.get("state"):
+        loader.set_state(open(args["state"], "rb").read())
+    batches = [next(loader) for _ in range(args["skip"])]
+    if args.get("save_state"):
+        open(args["save_state"], "wb").write(loader.get_state())
+    batches = [next(loader) for _ in range(args["take"])] if args["take"] >= 0 else list(loader)
+    loader.close()
+    flat = {}
+    for i, b in enumerate(batches):
+        flat[f"{i}/actions"] = b["actions"]
+        flat[f"{i}/front"] = b["observation"]["images"]["front"]
+        flat[f"{i}/pano"] = b["observation"]["pano"]
+        if "ids" in b:
+            flat[f"{i}/index"] = b["ids"]["index"]
+    np.savez(args["out"], n=len(batches), **flat)
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from data_pipeline.stats import main as stats_main
+
+    rng = np.random.default_rng(21)
+    root = tmp_path_factory.mktemp("loader") / "ds"
+    with DatasetWriter(root, shard_size=25) as w:
+        for n in (30, 17, 23, 20):  # 90 frames
+            w.add_episode(synthetic_episode(rng, num_frames=n))
+    assert stats_main([str(root), "--action-horizon", "8"]) == 0
+    return root
+
+
+def _tokenizer(text, state_norm):
+    ids = np.zeros(12, np.int32)
+    data = list(text.encode())[:12]
+    ids[: len(data)] = data
+    return ids, ids > 0
+
+
+def _spawn(tmp_path, name, root, loader_kwargs, **job):
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    out = tmp_path / f"{name}.npz"
+    args = {"root": str(root), "loader": loader_kwargs, "out": str(out), **job}
+    proc = subprocess.Popen(
+        [sys.executable, str(script), json.dumps(args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    return proc, out
+
+
+def _collect(proc, out):
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err.decode()[-3000:]
+    z = np.load(out)
+    return [
+        {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"{i}/")}
+        for i in range(int(z["n"]))
+    ]
+
+
+def test_batches_have_the_model_structure(dataset):
+    loader = make_loader(
+        dataset, batch_size=4, seed=0, tokenizer=_tokenizer, shard_index=0, shard_count=1, **COMMON
+    )
+    b = next(loader)
+    loader.close()
+    obs = b["observation"]
+    assert set(obs) == {
+        "images",
+        "image_masks",
+        "pano",
+        "pano_mask",
+        "state",
+        "tokenized_prompt",
+        "tokenized_prompt_mask",
+    }
+    for cam in embodiment.LOCAL_CAMERAS:
+        assert obs["images"][cam].shape == (4, *IMG, 3) and obs["images"][cam].dtype == np.float32
+        assert -1 <= obs["images"][cam].min() and obs["images"][cam].max() <= 1
+        assert obs["image_masks"][cam].dtype == bool and obs["image_masks"][cam].all()
+    assert obs["pano"].shape == (4, *PANO, 3) and obs["pano_mask"].all()
+    assert obs["state"].shape == (4, 32) and obs["state"].dtype == np.float32
+    assert (obs["state"][:, 17:] == 0).all()
+    assert obs["tokenized_prompt"].shape == (4, 12) and obs["tokenized_prompt"].dtype == np.int32
+    assert obs["tokenized_prompt_mask"].dtype == bool
+    assert b["actions"].shape == (4, 8, 32) and (b["actions"][:, :, 17:] == 0).all()
+    assert b["action_mask"].shape == (4, 8) and b["action_mask"].dtype == bool
+    # Quantile-normalised actions sit mostly inside [-1, 1].
+    assert np.mean(np.abs(b["actions"][:, :, :17]) <= 1.0) > 0.9
+
+
+def test_resume_in_a_fresh_process_matches_uninterrupted_and_sharding_covers_each_record_once(
+    dataset, tmp_path
+):
+    resume_kwargs = dict(batch_size=4, seed=5, augment=True, shard_index=0, shard_count=1, **COMMON)
+    k, m = 3, 4
+    # Launch the independent subprocesses together: the two shards and the first resume leg.
+    shard_kwargs = [
+        dict(
+            batch_size=5,
+            seed=9,
+            shard_index=i,
+            shard_count=2,
+            num_epochs=2,
+            include_ids=True,
+            **COMMON,
+        )
+        for i in range(2)
+    ]
+    shards = [
+        _spawn(tmp_path, f"shard{i}", dataset, kw, skip=0, take=-1)
+        for i, kw in enumerate(shard_kwargs)
+    ]
+    state_file = tmp_path / "state.json"
+    first = _spawn(
+        tmp_path, "first", dataset, resume_kwargs, skip=k, take=0, save_state=str(state_file)
+    )
+
+    loader = make_loader(dataset, **resume_kwargs)
+    uninterrupted = [next(loader) for _ in range(k + m)]
+    loader.close()
+
+    _collect(*first)
+    assert json.loads(state_file.read_bytes())["grain"]
+    second = _spawn(
+        tmp_path, "second", dataset, resume_kwargs, skip=0, take=m, state=str(state_file)
+    )
+
+    per_shard = [_collect(*s) for s in shards]
+    for i, batches in enumerate(per_shard):
+        assert len(batches) == 18, i  # 45 records per shard and epoch, batches of 5
+    for epoch in range(2):
+        seen = np.concatenate(
+            [b["index"] for batches in per_shard for b in batches[epoch * 9 : (epoch + 1) * 9]]
+        )
+        assert sorted(seen.tolist()) == list(range(90)), epoch
+    # A global shuffle: shard 0 does not just hold one contiguous half.
+    first_epoch0 = np.concatenate([b["index"] for b in per_shard[0][:9]])
+    assert first_epoch0.min() < 20 and first_epoch0.max() > 70
+    # Each epoch is a different permutation.
+    e0 = np.concatenate([b["index"] for b in per_shard[0][:9]])
+    e1 = np.concatenate([b["index"] for b in per_shard[0][9:]])
+    assert not np.array_equal(e0, e1)
+
+    resumed = _collect(*second)
+    for want, got in zip(uninterrupted[k:], resumed, strict=True):
+        assert np.array_equal(want["actions"], got["actions"])
+        assert np.array_equal(want["observation"]["images"]["front"], got["front"])
+        assert np.array_equal(want["observation"]["pano"], got["pano"])
+    # Augmentation is on: batches at different positions differ.
+    assert not np.array_equal(uninterrupted[0]["actions"], uninterrupted[1]["actions"])
+
+
+@pytest.mark.timeout(120)
+def test_worker_processes_give_the_same_stream_and_restore(dataset):
+    kwargs = dict(batch_size=4, seed=2, augment=True, shard_index=0, shard_count=1, **COMMON)
+    ref = make_loader(dataset, num_workers=0, **kwargs)
+    want = [next(ref) for _ in range(4)]
+    ref.close()
+    loader = make_loader(dataset, num_workers=2, **kwargs)
+    try:
+        got = [next(loader) for _ in range(2)]
+        state = loader.get_state()
+    finally:
+        loader.close()
+    restored = make_loader(dataset, num_workers=2, **kwargs)
+    try:
+        restored.set_state(state)
+        got += [next(restored) for _ in range(2)]
+    finally:
+        restored.close()
+    for w, g in zip(want, got, strict=True):
+        assert np.array_equal(w["actions"], g["actions"])
+        assert np.array_equal(
+            w["observation"]["images"]["front"], g["observation"]["images"]["front"]
+        )
+    other = make_loader(dataset, num_workers=0, **{**kwargs, "seed": 3})
+    with pytest.raises(ValueError, match="different pipeline.*seed"):
+        other.set_state(state)
+    other.close()
+
+
+def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp_path):
+    import dataclasses
+    import pickle
+
+    from data_pipeline.loader import loader_for_training
+    from data_pipeline.transforms import load_prompt_tokenizer
+    from panovla_jax.models.tokenizer import PromptTokenizer, train_tiny_sentencepiece
+
+    model_path = train_tiny_sentencepiece(
+        tmp_path / "tok", ["please move pen to the left", "please move pen to the right"] * 20
+    )
+
+    @dataclasses.dataclass(frozen=True)
+    class Data:
+        dataset: str
+        tokenizer: str
+        norm_stats: str = ""
+        num_workers: int = 0
+        augment: bool = False
+
+    @dataclasses.dataclass(frozen=True)
+    class Model:
+        image_size: tuple = IMG
+        pano_size: tuple = PANO
+        action_horizon: int = 8
+        action_dim: int = 32
+        max_token_len: int = 48
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        data: Data
+        model: Model = Model()
+        seed: int = 0
+
+    cfg = Cfg(Data(dataset=str(dataset), tokenizer=str(model_path)))
+    loader, stats = loader_for_training(cfg, 2)
+    batch = next(loader)
+    loader.close()
+    assert set(stats) == {"state", "actions"}
+    ids, mask = (
+        batch["observation"]["tokenized_prompt"],
+        batch["observation"]["tokenized_prompt_mask"],
+    )
+    assert ids.shape == (2, 48) and ids.dtype == np.int32 and mask.any(axis=1).all()
+    assert (ids[~mask] == 0).all()
+    assert batch["actions"].shape == (2, 8, 32)
+    # The tokenizer travels to worker processes pickled, and tokenizes as the model's does.
+    tok = pickle.loads(pickle.dumps(load_prompt_tokenizer(model_path, 48)))
+    state = np.linspace(-1, 1, 17)
+    want = PromptTokenizer(model_path, 48).tokenize("please move pen to the left", state)
+    got = tok("please move pen to the left", state)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    with pytest.raises(ValueError, match="data.dataset is empty"):
+        loader_for_training(Cfg(Data(dataset="", tokenizer="")), 2)
+    with pytest.raises(FileNotFoundError, match="SentencePiece model not found"):
+        loader_for_training(Cfg(Data(dataset=str(dataset), tokenizer="")), 2)

@@ -1,0 +1,208 @@
+"""Episode schema, writer and reader: round trips, append, rejection, corruption."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from data_pipeline import Dataset, DatasetError, DatasetWriter, EpisodeError
+from data_pipeline.manifest import MANIFEST_NAME
+from data_pipeline.synthetic import synthetic_episode
+from panovla_jax import embodiment
+
+
+def _episodes(n, seed=0, **kw):
+    rng = np.random.default_rng(seed)
+    return [synthetic_episode(rng, num_frames=int(rng.integers(12, 30)), **kw) for _ in range(n)]
+
+
+def _snapshot(root):
+    return {p.name: p.read_bytes() for p in sorted(root.iterdir())}
+
+
+def test_round_trip_arrays_exact_images_within_jpeg_tolerance(tmp_path):
+    eps = _episodes(3, extras=True)
+    with DatasetWriter(tmp_path / "ds", shard_size=17) as w:
+        assert [w.add_episode(e) for e in eps] == [0, 1, 2]
+    ds = Dataset(tmp_path / "ds")
+    assert ds.num_episodes == 3
+    assert ds.num_frames == sum(e.num_frames for e in eps)
+    assert len(ds.manifest["shards"]) == -(-ds.num_frames // 17)
+    for i, ep in enumerate(eps):
+        back = ds.episode(i)
+        for field in ("state", "action", "timestamp"):
+            got, want = getattr(back, field), getattr(ep, field)
+            assert got.dtype == want.dtype and np.array_equal(got, want), field
+        for name in ep.extras:
+            assert np.array_equal(back.extras[name], ep.extras[name]), name
+            assert back.extras[name].dtype == ep.extras[name].dtype
+        for cam in embodiment.LOCAL_CAMERAS:
+            err = np.abs(back.images[cam].astype(int) - ep.images[cam].astype(int))
+            assert back.images[cam].shape == ep.images[cam].shape
+            assert err.mean() < 3.0 and err.max() < 40, cam
+        assert np.abs(back.pano.astype(int) - ep.pano.astype(int)).mean() < 3.0
+        assert (back.instruction, back.task, back.spatial_setting) == (
+            ep.instruction,
+            ep.task,
+            ep.spatial_setting,
+        )
+        assert back.stages == ep.stages and back.stage_frames == ep.stage_frames
+    # Random access by global index agrees with the per-episode view.
+    g = ds.episodes[2]["start"] + 5
+    fr = ds.frame(g)
+    assert (fr["episode_index"], fr["frame_index"]) == (2, 5)
+    assert np.array_equal(fr["state"], eps[2].state[5])
+
+
+def test_png_is_lossless_and_manifest_describes_the_dataset(tmp_path):
+    (ep,) = _episodes(1)
+    with DatasetWriter(tmp_path / "ds", image_format="png") as w:
+        w.add_episode(ep)
+    ds = Dataset(tmp_path / "ds")
+    back = ds.episode(0)
+    assert np.array_equal(back.images["front"], ep.images["front"])
+    assert np.array_equal(back.pano, ep.pano)
+    m = json.loads((tmp_path / "ds" / MANIFEST_NAME).read_text())
+    assert m["fps"] == 25 and m["version"] == 1 and m["num_frames"] == ep.num_frames
+    assert m["features"]["state"]["shape"] == [17]
+    assert m["features"]["pano"]["shape"] == [16, 32, 3]
+    assert m["features"]["images"]["left_wrist"]["shape"] == [32, 32, 3]
+    assert m["shards"][0]["num_records"] == ep.num_frames
+    entry = m["episodes"][0]
+    assert entry["start"] == 0 and entry["length"] == ep.num_frames
+    assert entry["stage_frames"] == list(ep.stage_frames)
+
+
+def test_append_adds_shards_and_episodes(tmp_path):
+    root = tmp_path / "ds"
+    a, b, c = _episodes(3, seed=1)
+    with DatasetWriter(root, shard_size=10) as w:
+        w.add_episode(a)
+    shards_before = Dataset(root).manifest["shards"]
+    with pytest.raises(FileExistsError, match="append=True"):
+        DatasetWriter(root)
+    with DatasetWriter(root, shard_size=10, append=True) as w:
+        assert w.add_episode(b) == 1
+        assert w.add_episode(c) == 2
+    ds = Dataset(root)
+    assert ds.num_episodes == 3
+    assert ds.manifest["shards"][: len(shards_before)] == shards_before
+    assert ds.episodes[1]["start"] == a.num_frames
+    assert np.array_equal(ds.episode(2).action, c.action)
+    assert np.array_equal(ds.episode(0).state, a.state)
+
+
+def _bad(mutate):
+    (ep,) = _episodes(1, seed=3)
+    mutate(ep)
+    return ep
+
+
+@pytest.mark.parametrize(
+    "mutate, pattern",
+    [
+        (
+            lambda e: e.state.__setitem__((7, 3), np.nan),
+            r"episode 1, frame 7, field 'state'.*dim 3",
+        ),
+        (lambda e: e.action.__setitem__((4, 14), np.inf), r"episode 1, frame 4, field 'action'"),
+        (lambda e: setattr(e, "state", e.state[:, :16]), r"episode 1, field 'state'.*shape"),
+        (lambda e: setattr(e, "action", e.action.astype(np.float64)), r"field 'action'.*float32"),
+        (lambda e: setattr(e, "action", e.action[:-1]), r"episode 1, field 'action'.*shape"),
+        (lambda e: e.timestamp.__setitem__(5, e.timestamp[4]), r"frame 5, field 'timestamp'"),
+        (
+            lambda e: e.images.__setitem__("front", e.images["front"][:-2]),
+            r"field \"images\['front'\]\".*shape|field 'images\['front'\]'.*shape",
+        ),
+        (lambda e: setattr(e, "pano", e.pano[:, :, :20]), r"field 'pano'"),
+        (lambda e: setattr(e, "stage_frames", (0, 1)), r"field 'stage_frames'"),
+        (lambda e: setattr(e, "instruction", ""), r"field 'instruction'"),
+    ],
+)
+def test_bad_episode_is_rejected_and_dataset_unchanged(tmp_path, mutate, pattern):
+    root = tmp_path / "ds"
+    (good,) = _episodes(1)
+    with DatasetWriter(root, shard_size=8) as w:
+        w.add_episode(good)
+    before = _snapshot(root)
+    with DatasetWriter(root, shard_size=8, append=True) as w:
+        with pytest.raises(EpisodeError, match=pattern):
+            w.add_episode(_bad(mutate))
+    assert _snapshot(root) == before
+    assert Dataset(root).num_episodes == 1
+
+
+def test_episode_not_matching_dataset_features_is_rejected(tmp_path):
+    root = tmp_path / "ds"
+    with DatasetWriter(root) as w:
+        w.add_episode(_episodes(1)[0])
+        rng = np.random.default_rng(5)
+        with pytest.raises(EpisodeError, match=r"episode 1, field 'images\['front'\]'"):
+            w.add_episode(synthetic_episode(rng, image_size=(24, 32)))
+        with pytest.raises(EpisodeError, match=r"episode 1, field 'images'.*cameras"):
+            w.add_episode(synthetic_episode(rng, cameras=("front",)))
+    assert Dataset(root).num_episodes == 1
+
+
+def test_truncated_shard_is_refused_naming_shard_and_record(tmp_path):
+    root = tmp_path / "ds"
+    with DatasetWriter(root, shard_size=20) as w:
+        for ep in _episodes(2):
+            w.add_episode(ep)
+    shard = root / Dataset(root).manifest["shards"][0]["file"]
+    data = shard.read_bytes()
+    shard.write_bytes(data[: len(data) // 2])
+    with pytest.raises(
+        DatasetError, match=rf"{shard.name}.*holds \d+ records.*lists 20.*index \d+"
+    ):
+        Dataset(root)
+
+
+def test_corrupted_record_names_shard_and_record(tmp_path):
+    root = tmp_path / "ds"
+    with DatasetWriter(root, shard_size=20) as w:
+        for ep in _episodes(2):
+            w.add_episode(ep)
+    ds = Dataset(root)
+    shard = root / ds.manifest["shards"][0]["file"]
+    data = bytearray(shard.read_bytes())
+    # Flip bytes inside the 8th record's payload (records are written in order; each one is
+    # its own chunk, so the 8th record's bytes lie past the first seven).
+    target = ds.record_bytes(7)[100:140]
+    pos = bytes(data).find(target)
+    assert pos > 0
+    data[pos : pos + 8] = bytes(b ^ 0xFF for b in data[pos : pos + 8])
+    shard.write_bytes(bytes(data))
+    ds = Dataset(root)  # the record count is intact
+    ds.frame(6)
+    with pytest.raises(DatasetError, match=rf"{shard.name}: record 7"):
+        ds.frame(7)
+    with pytest.raises(DatasetError, match=rf"{shard.name}: record 7"):
+        list(ds.iter_frames())
+
+
+def test_manifest_disagreeing_with_shards_is_refused(tmp_path):
+    root = tmp_path / "ds"
+    with DatasetWriter(root, shard_size=10) as w:
+        for ep in _episodes(2):
+            w.add_episode(ep)
+    m = json.loads((root / MANIFEST_NAME).read_text())
+    m["shards"][1]["num_records"] += 1
+    m["num_frames"] += 1
+    m["episodes"][-1]["length"] += 1
+    (root / MANIFEST_NAME).write_text(json.dumps(m))
+    with pytest.raises(
+        DatasetError, match=rf"{m['shards'][1]['file']}.*lists {m['shards'][1]['num_records']}"
+    ):
+        Dataset(root)
+    # A shard listed but missing on disk is refused too, naming it.
+    m["shards"][1]["num_records"] -= 1
+    m["num_frames"] -= 1
+    m["episodes"][-1]["length"] -= 1
+    (root / MANIFEST_NAME).write_text(json.dumps(m))
+    Dataset(root)
+    gone = root / m["shards"][2]["file"]
+    shutil.move(gone, tmp_path / "moved")
+    with pytest.raises(DatasetError, match=rf"{gone.name}.*missing"):
+        Dataset(root)
