@@ -57,14 +57,22 @@ def make_data(cfg: TrainConfig, local_batch_size: int):
     return loader_lib.loader_for_training(cfg, local_batch_size)
 
 
-def run(cfg: TrainConfig, *, progress: bool = True, max_steps: int | None = None) -> dict:
-    """Train until cfg.num_train_steps (or until `max_steps` in this call, for tests)."""
+def run(
+    cfg: TrainConfig, *, progress: bool = True, max_steps: int | None = None, data=None
+) -> dict:
+    """Train until cfg.num_train_steps (or for `max_steps` more in this call).
+
+    `data` replaces the configured batch source (an iterator with get_state/set_state).
+    """
     trainer = trainer_lib.build(cfg)
     config_json = cfg.to_json()
     run_dir = Path(cfg.run_dir)
     resuming = checkpoint.claim_run_dir(run_dir, config_json, overwrite=cfg.overwrite)
     mngr = checkpoint.manager(run_dir / "checkpoints", keep=cfg.keep)
-    data, norm_stats = make_data(cfg, trainer.local_batch_size)
+    if data is None:
+        data, norm_stats = make_data(cfg, trainer.local_batch_size)
+    else:
+        norm_stats = None
 
     start = checkpoint.latest_step(run_dir / "checkpoints") if resuming else None
     if start is not None:

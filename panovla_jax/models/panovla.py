@@ -395,7 +395,7 @@ class PanoVLAModel:
         def body(i, x):
             time = jnp.full((b,), 1.0 + i * dt)
             v = self.denoise_step(params, kv_cache, context_mask, x, time)
-            return x + dt * v
+            return x + dt * self._pin_padding(v, x, time)
 
         return jax.lax.fori_loop(0, num_steps, body, x)
 
@@ -410,5 +410,16 @@ class PanoVLAModel:
         for i in range(num_steps):
             time = jnp.full((b,), 1.0 + i * dt)
             v = self.module.apply({"params": params}, observation, x, time)
-            x = x + dt * v
+            x = x + dt * self._pin_padding(v, x, time)
         return x
+
+    def _pin_padding(self, v: jax.Array, x: jax.Array, time: jax.Array) -> jax.Array:
+        """Velocity with padded dims replaced by their exact flow (actions there are 0).
+
+        The loss never supervises padded dims, so the network's velocity there is arbitrary;
+        integrating it would feed off-distribution inputs back into the model. With zero
+        targets x_t = t·noise, whose velocity is x_t / t: the padded dims then follow the
+        training distribution exactly.
+        """
+        dim_mask = jnp.arange(self.config.action_dim) < self.config.real_action_dim
+        return jnp.where(dim_mask, v, x / time[:, None, None])

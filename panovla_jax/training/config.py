@@ -40,6 +40,7 @@ class TrainConfig:
     frozen: tuple[str, ...] = ("lm", "pano_encoder")  # freeze.NAMED_FILTERS names or regexes
     frozen_dtype: str = "bfloat16"  # storage dtype of frozen params ("" keeps float32)
     fsdp_devices: int = 1  # size of the mesh's fsdp axis (must divide the device count)
+    fsdp_min_bytes: int = 4 * 2**20  # arrays smaller than this stay replicated under FSDP
     checkpoint_dir: str = ""  # run directory; empty = runs/<name>
     save_every: int = 1_000  # steps between checkpoints
     keep: int = 3  # checkpoints kept

@@ -42,14 +42,16 @@ def fsdp_spec(
     return PartitionSpec()
 
 
-def tree_shardings(mesh: Mesh, tree) -> object:
+def tree_shardings(mesh: Mesh, tree, min_fsdp_bytes: int = 4 * 2**20) -> object:
     """NamedShardings for every array leaf of `tree` (arrays or ShapeDtypeStructs)."""
     fsdp_size = mesh.shape[FSDP_AXIS]
 
     def one(leaf):
         if not hasattr(leaf, "shape"):
             return NamedSharding(mesh, PartitionSpec())
-        spec = fsdp_spec(tuple(leaf.shape), np.dtype(leaf.dtype).itemsize, fsdp_size)
+        spec = fsdp_spec(
+            tuple(leaf.shape), np.dtype(leaf.dtype).itemsize, fsdp_size, min_fsdp_bytes
+        )
         return NamedSharding(mesh, spec)
 
     return jax.tree.map(one, tree)

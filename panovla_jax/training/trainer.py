@@ -84,7 +84,7 @@ def build(config: TrainConfig, devices=None) -> Trainer:
     optimizer = make_optimizer(config.optimizer)
     trainer = Trainer(config, mesh, model, optimizer, None, None)
     abstract = trainer.abstract_state()
-    trainer.state_shardings = sharding.tree_shardings(mesh, abstract)
+    trainer.state_shardings = sharding.tree_shardings(mesh, abstract, config.fsdp_min_bytes)
     batch_sharding = sharding.batch_sharding(mesh)
     trainer.step_fn = jax.jit(
         lambda state, batch: train_step(model, optimizer, state, batch),

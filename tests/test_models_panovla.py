@@ -1,0 +1,146 @@
+"""The five methods on tiny variants: init, loss, sampling, KV cache, overfitting."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import configs
+from panovla_jax.models import panovla
+from panovla_jax.models.panovla import METHODS, ModelConfig, PanoVLAModel
+from panovla_jax.training.synthetic import SyntheticSource
+
+TINY = configs.TINY_MODEL
+
+
+@pytest.fixture(scope="module", params=METHODS)
+def method_model(request):
+    model = PanoVLAModel(dataclasses.replace(TINY, method=request.param))
+    params = model.init(jax.random.key(0), batch_size=2)
+    return model, params
+
+
+def test_every_method_computes_a_loss_and_samples(method_model):
+    model, params = method_model
+    cfg = model.config
+    obs, actions = cfg.fake_observation(2), cfg.fake_actions(2)
+    loss = jax.jit(model.compute_loss)(params, jax.random.key(1), obs, actions)
+    assert np.isfinite(float(loss)) and float(loss) > 0
+    sampled = jax.jit(model.sample_actions)(params, jax.random.key(2), obs)
+    assert sampled.shape == (2, cfg.action_horizon, cfg.action_dim)
+    assert np.all(np.isfinite(np.asarray(sampled)))
+    has_pano_expert = any("_2" in k for k in params["PaliGemma"]["llm"]["layers"]["attn"])
+    assert has_pano_expert == cfg.uses_pano_expert
+    assert ("pano_encoder" in params) == (cfg.method == "panovla")
+
+
+def test_kv_cached_sampling_equals_full_recompute():
+    model = PanoVLAModel(TINY)
+    params = model.init(jax.random.key(0), batch_size=2)
+    obs = TINY.fake_observation(2)
+    # Some padding in the prompt and a masked camera, so masks matter.
+    obs = obs.replace(image_masks={**obs.image_masks, "left_wrist": jnp.array([True, False])})
+    cached = jax.jit(model.sample_actions, static_argnums=3)(params, jax.random.key(3), obs, 4)
+    full = jax.jit(model.sample_actions_uncached, static_argnums=3)(
+        params, jax.random.key(3), obs, 4
+    )
+    np.testing.assert_allclose(np.asarray(cached), np.asarray(full), atol=2e-5, rtol=1e-5)
+
+
+def _perturbed(params, scale=0.05):
+    """Zero-initialised heads and adaRMS gates hide every input at init; perturb them all."""
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.key(42), len(leaves))
+    noisy = [x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)]
+    return jax.tree.unflatten(tree, noisy)
+
+
+def test_panorama_reaches_the_actions_exactly_for_panorama_methods(method_model):
+    model, params = method_model
+    params = _perturbed(params)
+    cfg = model.config
+    obs = cfg.fake_observation(1)
+    other = obs.replace(pano=-obs.pano)
+    sample = jax.jit(model.sample_actions)
+    a = np.asarray(sample(params, jax.random.key(4), obs))
+    b = np.asarray(sample(params, jax.random.key(4), other))
+    if cfg.method == "pi05":
+        np.testing.assert_array_equal(a, b)
+    else:
+        assert np.abs(a - b).max() > 1e-4
+    # A masked-out panorama is as good as absent.
+    masked = obs.replace(pano_mask=jnp.zeros((1,), bool))
+    masked_other = other.replace(pano_mask=jnp.zeros((1,), bool))
+    np.testing.assert_allclose(
+        np.asarray(sample(params, jax.random.key(4), masked)),
+        np.asarray(sample(params, jax.random.key(4), masked_other)),
+        atol=1e-6,
+    )
+
+
+def test_loss_is_the_reference_flow_matching_mse_over_real_dims_and_valid_steps():
+    model = PanoVLAModel(dataclasses.replace(TINY, method="pi05"))
+    params = model.init(jax.random.key(0), batch_size=2)
+    obs, actions = TINY.fake_observation(2), TINY.fake_actions(2)
+    mask = jnp.zeros((2, TINY.action_horizon), bool).at[0, :3].set(True).at[1, 5].set(True)
+    rng = jax.random.key(5)
+    loss = float(jax.jit(model.compute_loss)(params, rng, obs, actions, mask))
+
+    # The reference: t ~ Beta(1.5, 1)*0.999 + 0.001, x_t = t*noise + (1-t)*a, u = noise - a.
+    noise_rng, time_rng = jax.random.split(rng)
+    noise = jax.random.normal(noise_rng, actions.shape)
+    t = jax.random.beta(time_rng, 1.5, 1.0, (2,)) * 0.999 + 0.001
+    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
+    v = model.module.apply({"params": params}, obs, x_t, t)
+    err = np.asarray((v - (noise - actions)) ** 2)[..., : TINY.real_action_dim]
+    expected = err[np.asarray(mask)].mean()
+    np.testing.assert_allclose(loss, expected, rtol=1e-5)
+    # Every step valid: a different (larger) set of terms.
+    full = float(jax.jit(model.compute_loss)(params, rng, obs, actions))
+    assert not np.isclose(full, loss)
+
+
+def test_flow_matching_overfits_a_fixed_batch():
+    import optax
+
+    cfg = dataclasses.replace(TINY, method="pi05")
+    model = PanoVLAModel(cfg)
+    params = model.init(jax.random.key(0), batch_size=4)
+    batch = SyntheticSource(cfg, batch_size=4, size=4, seed=0)._example_batch(np.arange(4))
+    from panovla_jax.models.observation import Observation
+
+    obs = Observation.from_dict(batch["observation"])
+    target = jnp.asarray(batch["actions"])
+    steps = 500
+    opt = optax.adam(optax.cosine_decay_schedule(5e-3, steps))
+    opt_state = opt.init(params)
+
+    @jax.jit
+    def step(params, opt_state, rng):
+        loss, grads = jax.value_and_grad(model.compute_loss)(params, rng, obs, target)
+        updates, opt_state = opt.update(grads, opt_state)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    sample = jax.jit(model.sample_actions)
+    real = slice(0, cfg.real_action_dim)
+    err0 = float(jnp.mean((sample(params, jax.random.key(9), obs) - target)[..., real] ** 2))
+    for i in range(steps):
+        params, opt_state, loss = step(params, opt_state, jax.random.key(i))
+    err1 = float(jnp.mean((sample(params, jax.random.key(9), obs) - target)[..., real] ** 2))
+    assert err1 < 0.05 * err0, (err0, err1)
+
+
+def test_config_validation_messages():
+    with pytest.raises(ValueError, match="unknown method"):
+        ModelConfig(method="pi0")
+    with pytest.raises(ValueError, match="pano_size"):
+        ModelConfig(pano_size=(16, 16))
+
+
+def test_resize_with_pad_keeps_aspect():
+    img = jnp.ones((1, 16, 32, 3))
+    out = panovla.resize_with_pad(img, 28, 28)
+    assert out.shape == (1, 28, 28, 3)
+    assert float(out[0, 0, 0, 0]) == -1.0 and float(out[0, 14, 14, 0]) == 1.0
