@@ -59,6 +59,8 @@ class ModelConfig:
     adapter_hidden: int = 1024  # hidden width of the token adapter MLP
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     remat: bool = True  # rematerialise scanned layers in the backward pass
+    remat_policy: str = "nothing_saveable"  # jax.checkpoint_policies name for the scanned layers
+    attn_impl: str = "einsum"  # attention kernel: "einsum" (reference), "xla" or "cudnn"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -142,6 +144,8 @@ class PaliGemma(nn.Module):
             vocab_size=cfg.vocab_size,
             embed_dtype=cfg.dtype,
             remat=cfg.remat,
+            remat_policy=cfg.remat_policy,
+            attn_impl=cfg.attn_impl,
         )
         self.img = siglip.Module(
             variant=cfg.siglip_variant, num_classes=experts[0].width, dtype_mm=cfg.dtype

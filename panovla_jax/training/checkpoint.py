@@ -30,8 +30,14 @@ class RunMismatchError(RuntimeError):
 
 # Fields that may change between invocations of the same run: how long it runs, how often it
 # logs and saves, where it lives. Everything else defines the run.
-_NON_IDENTITY_FIELDS = ("num_train_steps", "save_every", "keep", "log_every", "overwrite",
-                        "checkpoint_dir")
+_NON_IDENTITY_FIELDS = (
+    "num_train_steps",
+    "save_every",
+    "keep",
+    "log_every",
+    "overwrite",
+    "checkpoint_dir",
+)
 
 
 def fingerprint(config_json: str) -> str:

@@ -16,7 +16,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh
 
-from panovla_jax.models import pi05_weights
+from panovla_jax.models import pano_encoder_checkpoint, pi05_weights
 from panovla_jax.models.panovla import PanoVLAModel
 from panovla_jax.training import freeze, sharding, train_state
 from panovla_jax.training.config import TrainConfig
@@ -62,18 +62,22 @@ class Trainer:
         )
 
     def init_state(self) -> train_state.TrainState:
-        """Fresh state, created in place with its shardings."""
-        rng_data = jax.random.key_data(jax.random.key(self.config.seed))
-        if not self.config.pretrained:
+        """Fresh state, created in place with its shardings; pretrained parts overlaid."""
+        cfg = self.config
+        rng_data = jax.random.key_data(jax.random.key(cfg.seed))
+        if not cfg.pretrained and not cfg.pano_encoder:
             return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data)
-        params = jax.device_get(jax.jit(self.model.init)(jax.random.key(self.config.seed)))
-        public = pi05_weights.load_pi05_params(self.config.pretrained)
-        params, kept = pi05_weights.merge_pi05_params(params, public)
-        log.info(
-            "loaded π0.5 weights from %s; %d leaves initialised fresh",
-            self.config.pretrained,
-            len(kept),
-        )
+        init_rng = jax.random.split(jax.random.wrap_key_data(rng_data))[0]
+        params = jax.device_get(jax.jit(self.model.init)(init_rng))
+        if cfg.pretrained:
+            public = pi05_weights.load_pi05_params(cfg.pretrained)
+            params, kept = pi05_weights.merge_pi05_params(params, public)
+            log.info("loaded π0.5 weights from %s; %d leaves fresh", cfg.pretrained, len(kept))
+        if cfg.pano_encoder:
+            params = pano_encoder_checkpoint.overlay(
+                params, cfg.pano_encoder, cfg.model.pano_encoder_variant
+            )
+            log.info("loaded the panorama encoder from %s", cfg.pano_encoder)
         return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data, params)
 
 

@@ -1,0 +1,162 @@
+"""Pretrain the panorama encoder's segmentation and depth branches on simulated ERP frames.
+
+`python -m experiments.pretrain_pano --data DIR [DIR ...] --out DIR [--variant base]`
+
+DIR is a dataset written by `experiments.collect` (its frames carry ground-truth `pano_depth`
+and `pano_seg` extras). Losses are weighted by cos(latitude) so the stretched poles of the ERP
+do not dominate. The saved encoder is what `panovla` configs load frozen (`pano_encoder=DIR`).
+Writes `<out>/encoder.json` (metrics), `<out>/params` and `<out>/predictions.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from data_pipeline import Dataset
+from panovla_jax.models import pano_encoder
+from panovla_jax.models import pano_encoder_checkpoint as enc_ckpt
+
+
+def load_frames(roots, pano_size, max_frames: int, seed: int):
+    """ERP [n, H, 2H, 3] in [-1, 1], seg [n, H, 2H] int32, depth [n, H, 2H], valid [n, H, 2H]."""
+    h, w = pano_size
+    index = [(r, i) for r in roots for i in range(len(Dataset(r)))]
+    rng = np.random.default_rng(seed)
+    picks = rng.permutation(len(index))[:max_frames]
+    datasets = {r: Dataset(r) for r in roots}
+    erps, segs, depths = [], [], []
+    for k in picks:
+        root, i = index[k]
+        frame = datasets[root].frame(i)
+        extras = frame["extras"]
+        for key in ("pano_seg", "pano_depth"):
+            if key not in extras:
+                raise ValueError(
+                    f"{root}: frame {i} has no {key!r} extra; collect with experiments.collect"
+                )
+        erps.append(cv2.resize(frame["pano"], (w, h), interpolation=cv2.INTER_AREA))
+        segs.append(cv2.resize(extras["pano_seg"].astype(np.int32).squeeze(), (w, h),
+                               interpolation=cv2.INTER_NEAREST))
+        depths.append(cv2.resize(extras["pano_depth"].astype(np.float32).squeeze(), (w, h),
+                                 interpolation=cv2.INTER_NEAREST))
+    erp = np.stack(erps).astype(np.float32) / 127.5 - 1.0
+    seg = np.stack(segs).astype(np.int32)
+    depth = np.stack(depths)
+    valid = np.isfinite(depth) & (depth > 0)
+    depth = np.where(valid, depth, 1.0).astype(np.float32)
+    return erp, seg, depth, valid
+
+
+def train(erp, seg, depth, valid, *, variant: str, steps: int, batch: int, lr: float, seed: int,
+          progress: bool = True):
+    cfg = pano_encoder.get_config(variant)
+    enc = pano_encoder.PanoEncoder(cfg)
+    n_eval = max(1, len(erp) // 10)
+    train_idx = np.arange(n_eval, len(erp))
+    params = jax.jit(enc.init)(jax.random.key(seed), jnp.asarray(erp[:1]))["params"]
+    opt = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, min(100, steps // 10), steps))
+    opt_state = opt.init(params)
+
+    def loss_fn(params, x, s, d, v):
+        _, aux = enc.apply({"params": params}, x)
+        return pano_encoder.pano_pretrain_loss(aux, s, d, v)
+
+    @jax.jit
+    def step(params, opt_state, x, s, d, v):
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, x, s, d, v)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    evaluate = jax.jit(lambda p, x, s, d, v: loss_fn(p, x, s, d, v)[1])
+    rng = np.random.default_rng(seed)
+    history = []
+    for i in tqdm(range(steps), desc="pretrain_pano", disable=not progress):
+        idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=False)
+        params, opt_state, metrics = step(params, opt_state, erp[idx], seg[idx], depth[idx],
+                                          valid[idx])
+        if i == 0 or (i + 1) % max(1, steps // 10) == 0:
+            history.append({"step": i + 1, **{k: float(v) for k, v in metrics.items()}})
+    ev = evaluate(params, erp[:n_eval], seg[:n_eval], depth[:n_eval], valid[:n_eval])
+    return params, history, {k: float(v) for k, v in ev.items()}, enc
+
+
+def prediction_sheet(enc, params, erp, seg, depth, path: Path, n: int = 3) -> None:
+    """Rows of ERP | GT seg | predicted seg | GT depth | predicted depth."""
+    _, aux = jax.jit(enc.apply)({"params": params}, jnp.asarray(erp[:n]))
+    pred_seg = np.asarray(jnp.argmax(aux["seg_logits"], -1))
+    pred_depth = np.asarray(aux["depth"][..., 0])
+    h, w = erp.shape[1:3]
+    palette = (np.random.default_rng(0).uniform(0, 255, (256, 3))).astype(np.uint8)
+
+    def up(x, nearest=True):
+        return cv2.resize(x, (w, h), interpolation=cv2.INTER_NEAREST if nearest else
+                          cv2.INTER_LINEAR)
+
+    def depth_rgb(d):
+        d = np.clip(d / 6.0, 0, 1)
+        return cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1]
+
+    rows = []
+    for i in range(min(n, len(erp))):
+        rgb = ((erp[i] + 1) * 127.5).astype(np.uint8)
+        rows.append(np.concatenate([
+            rgb, palette[seg[i] % 256], up(palette[pred_seg[i] % 256]),
+            depth_rgb(depth[i]), up(depth_rgb(pred_depth[i]))], axis=1))
+    cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", nargs="+", required=True, help="dataset root(s) from collect")
+    p.add_argument("--out", required=True)
+    p.add_argument("--variant", default="base", help="pano_encoder variant")
+    p.add_argument("--pano-height", type=int, default=64, help="ERP rows (cols = 2x)")
+    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-frames", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    for root in args.data:
+        if not (Path(root) / "manifest.json").exists():
+            print(f"error: {root} is not a dataset (no manifest.json)", file=sys.stderr)
+            return 2
+    try:
+        pano_encoder.get_config(args.variant)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    size = (args.pano_height, 2 * args.pano_height)
+    t0 = time.time()
+    try:
+        erp, seg, depth, valid = load_frames(args.data, size, args.max_frames, args.seed)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{len(erp)} ERP frames at {size[0]}x{size[1]} loaded in {time.time() - t0:.1f}s")
+    params, history, metrics, enc = train(
+        erp, seg, depth, valid, variant=args.variant, steps=args.steps, batch=args.batch,
+        lr=args.lr, seed=args.seed,
+    )
+    meta = {"variant": args.variant, "pano_size": list(size), "steps": args.steps,
+            "history": history, "eval": metrics, "data": [str(d) for d in args.data]}
+    out = Path(args.out)
+    enc_ckpt.save(out, params, meta)
+    prediction_sheet(enc, params, erp, seg, depth, out / "predictions.png")
+    print(f"held-out: {metrics}")
+    print(f"encoder saved to {out} (load with pano_encoder={out})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
