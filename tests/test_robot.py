@@ -259,24 +259,27 @@ def test_base_velocity_servo_world_frame(model):
 
 
 @pytest.mark.timeout(120)
-def test_mjx_matches_mujoco(model):
+def test_mjx_model_and_kinematics(model):
+    """The model converts to MJX (every feature supported) and MJX's forward kinematics put the
+    sites and cameras where MuJoCo does. (Stepping in MJX against MuJoCo is covered by the task
+    env tests, whose scenes hold this robot.)"""
     data = _home_data(model)
-    data.ctrl[model.actuator("left_joint1").id] = 0.4
-    data.ctrl[model.actuator("right_gripper").id] = 1.0
-    data.ctrl[model.actuator("base_x").id] = 0.5
+    rng = np.random.default_rng(0)
+    for name in E.ARM_JOINTS + E.BASE_JOINTS:
+        j = model.joint(name)
+        lo, hi = model.jnt_range[j.id] if model.jnt_limited[j.id] else (-1.0, 1.0)
+        data.qpos[j.qposadr[0]] = rng.uniform(lo, hi)
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
     mx = mjx.put_model(model)
     dx = mjx.put_data(model, data)
-
-    @jax.jit
-    def control_step(d):
-        return jax.lax.fori_loop(0, mjcf.CONTROL_SUBSTEPS, lambda _, d: mjx.step(mx, d), d)
-
-    for _ in range(5):
-        dx = control_step(dx)
-    for _ in range(5 * mjcf.CONTROL_SUBSTEPS):
-        mujoco.mj_step(model, data)
-    np.testing.assert_allclose(np.asarray(dx.qpos), data.qpos, atol=2e-3)
-    assert abs(float(dx.qpos[model.joint("left_joint1").qposadr[0]]) - 0.0) > 0.05
+    dx = jax.jit(mjx.kinematics)(mx, dx)
+    dx = jax.jit(mjx.camlight)(mx, dx)
+    np.testing.assert_allclose(np.asarray(dx.site_xpos), data.site_xpos, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(dx.cam_xpos), data.cam_xpos, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(dx.cam_xmat).reshape(-1, 9), data.cam_xmat.reshape(-1, 9), atol=1e-5
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,14 +377,20 @@ def test_clip_base_command():
 
 
 def test_wheels_batched_in_jax():
-    cmd = jnp.array([[0.5, 0.0, 0.0], [0.0, 0.0, 1.0], [-0.5, 0.5, 0.0]])
-    steer, speed = jax.jit(lambda c: wheels.wheel_kinematics(c[:, 0], c[:, 1], c[:, 2], xp=jnp))(
-        cmd
-    )
-    ref = [wheels.wheel_kinematics(*c) for c in np.asarray(cmd)]
-    assert steer.shape == (3, 4)
-    np.testing.assert_allclose(steer, [r[0] for r in ref], atol=1e-6)
-    np.testing.assert_allclose(speed, [r[1] for r in ref], rtol=1e-5)
+    cmd = np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 1.0], [-0.5, 0.5, 0.0], [0.8, 0.1, 0.6]])
+
+    @jax.jit
+    def everything(c):
+        out = {"kin": wheels.wheel_kinematics(c[:, 0], c[:, 1], c[:, 2], xp=jnp)}
+        for mode in wheels.BaseMode:
+            out[mode.name] = wheels.mode_steer(mode, c[:, 0], c[:, 1], c[:, 2], xp=jnp)
+        return out
+
+    out = everything(jnp.asarray(cmd))
+    assert out["kin"][0].shape == (4, 4)
+    np.testing.assert_allclose(out["kin"][0], wheels.wheel_kinematics(*cmd.T)[0], atol=1e-6)
+    np.testing.assert_allclose(out["kin"][1], wheels.wheel_kinematics(*cmd.T)[1], rtol=1e-5)
     for mode in wheels.BaseMode:
-        s, v = wheels.mode_steer(mode, cmd[:, 0], cmd[:, 1], cmd[:, 2], xp=jnp)
-        assert s.shape == (3, 4) and v.shape == (3, 4)
+        ref_steer, ref_speed = wheels.mode_steer(mode, *cmd.T)
+        np.testing.assert_allclose(out[mode.name][0], ref_steer, atol=1e-6)
+        np.testing.assert_allclose(out[mode.name][1], ref_speed, rtol=1e-5, atol=1e-6)

@@ -35,9 +35,12 @@ Collision: every robot collision geom has contype 2, conaffinity 1. Two robot ge
 (2 & 1 == 0 both ways), while any geom with the default contype = conaffinity = 1 (floor, tables,
 objects) collides with the robot. Purely visual geoms have contype = conaffinity = 0.
 
-Physics: ``TIMESTEP`` = 0.004 s, so one 25 Hz control step is ``CONTROL_SUBSTEPS`` = 10 physics
-steps. Arm links are gravity-compensated (``gravcomp`` = 1, like the real arm's controller), so
+Physics (:func:`apply_sim_options`): ``TIMESTEP`` = 0.004 s, so one 25 Hz control step is
+``CONTROL_SUBSTEPS`` = 10 physics steps; the implicitfast integrator (the servos' velocity
+gains are integrated implicitly) and a small solver budget (6 iterations, 8 line-search) for
+MJX. Arm links are gravity-compensated (``gravcomp`` = 1, like the real arm's controller), so
 the position servos hold targets without a steady-state sag; a held payload still loads them.
+The arm servos' forcerange (40 N m shoulder/elbow, 15 N m wrist) caps their speed on big steps.
 """
 
 from __future__ import annotations

@@ -1,0 +1,519 @@
+"""Batched, jittable cameras from the MJX state: a ray caster over the model's primitive geoms.
+
+Every pixel casts one ray from its camera's centre; rays are intersected analytically with every
+visible geom (plane, sphere, capsule, ellipsoid, cylinder, box), the nearest hit wins, and the
+pixel gets simple Lambertian shading of the geom's colour, the distance along the ray and the
+geom's segmentation class. Per camera and geom type, the (ray, geom) work is a few fused
+element-wise operations (ray direction into the geom's frame — the camera centre is shared, so
+its local coordinates are per geom — and the analytic hit test) followed by one variadic
+min-reduction over the geoms, so nothing of size [rays, geoms] need be stored: this suits the
+GPU. Only the hit geom's normal is computed, for
+shading (``mjx.ray`` returns none; ``experiments/bench_sim.py --compare-mjx-ray`` times both).
+
+Outputs per camera (pure functions of the data; ``jax.vmap`` over envs, or use
+:meth:`Renderer.render_batch`):
+
+- ``rgb``   uint8 [h, w, 3]; background (no hit) is black.
+- ``depth`` float32 [h, w]: metres along the ray from the camera centre (not the z-buffer
+  distance); 0 where the ray hits nothing.
+- ``seg``   int32 [h, w]: the hit geom's class id; 0 (background) where nothing is hit.
+
+Dual-fisheye cameras give [2, S, S, ...] (lens 0 forward, lens 1 backward); pixels outside a
+lens's image circle are black with depth 0 and class 0.
+
+Camera kinds and frames:
+
+- ``pinhole``: a MuJoCo camera (looks along its frame's -z, +y up, +x right); row 0 is the top
+  of the image. ``fovy`` is the vertical field of view in DEGREES (MuJoCo's convention);
+  pixels are square.
+- ``erp`` and ``dual_fisheye``: a panorama rig whose frame is given by the camera (or site)
+  named ``frame`` (default: ``name``; the robot's rig is ``pano``). The rig frame's axes are
+  x forward, y left, z up, so a rig-frame ray r points along ``xmat @ r`` in the world. Rays
+  come from ``panovla_jax.spherical`` (``erp_rays``, ``dual_fisheye_rays``); for dual fisheye
+  ``fovy`` is each lens's field of view in degrees (default 200).
+
+Einsum letters: p pixels (rays), g geoms, i/j 3-D components.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from panovla_jax import spherical
+
+KINDS = ("pinhole", "erp", "dual_fisheye")
+DEFAULT_FISHEYE_FOV_DEG = math.degrees(spherical.DEFAULT_FISHEYE_FOV)
+# Direction the light travels (world frame): from above, slightly from the front-left.
+DEFAULT_LIGHT_DIR = (-0.35, -0.25, -0.9)
+AMBIENT = 0.3  # shade of a surface facing away from the light
+DIFFUSE = 0.5  # Lambertian term of the fixed light
+HEADLIGHT = 0.2  # Lambertian term of a light at the camera, so shapes read from every side
+MUJOCO_DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)  # a geom rgba left at this value shows its material
+
+_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = (
+    int(mujoco.mjtGeom.mjGEOM_PLANE),
+    int(mujoco.mjtGeom.mjGEOM_SPHERE),
+    int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+    int(mujoco.mjtGeom.mjGEOM_ELLIPSOID),
+    int(mujoco.mjtGeom.mjGEOM_CYLINDER),
+    int(mujoco.mjtGeom.mjGEOM_BOX),
+)
+_SUPPORTED = (_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX)
+_EPS = 1e-6  # m; hits closer than this to the origin are ignored
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraSpec:
+    """One rendered camera."""
+
+    name: str  # output key; also the MuJoCo camera (or rig camera/site) unless ``frame`` is set
+    kind: str  # "pinhole" | "erp" | "dual_fisheye"
+    height: int  # image rows (dual_fisheye: the square lens image side S)
+    width: int  # image columns (erp: usually 2 * height; dual_fisheye: must equal height)
+    fovy: float | None = None  # degrees: pinhole vertical fov (None: the model camera's fovy);
+    # dual_fisheye: each lens's fov (None: 200); ignored for erp
+    frame: str | None = None  # camera or site whose pose is used (None: ``name``), e.g. "pano"
+
+    @property
+    def pose_name(self) -> str:
+        return self.name if self.frame is None else self.frame
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(
+                f"camera {self.name!r}: kind must be one of {KINDS}, got {self.kind!r}"
+            )
+        if self.height < 1 or self.width < 1:
+            raise ValueError(
+                f"camera {self.name!r}: height and width must be >= 1, got "
+                f"{self.height} x {self.width}"
+            )
+        if self.kind == "dual_fisheye" and self.height != self.width:
+            raise ValueError(
+                f"camera {self.name!r}: dual_fisheye lens images are square, got "
+                f"{self.height} x {self.width}"
+            )
+        if self.fovy is not None and not 0.0 < self.fovy < 360.0:
+            raise ValueError(f"camera {self.name!r}: fovy must be in (0, 360) degrees")
+
+
+def segmentation_classes(
+    mj_model: mujoco.MjModel, mapping: Mapping[str, int] | None = None, *, default: int = 0
+) -> np.ndarray:
+    """Class id of every geom, [ngeom] int32.
+
+    Without ``mapping``, geom g gets class g + 1 (instance ids; 0 stays background). With it,
+    a geom takes the class of its own name, else of its name's prefix before the first ".",
+    else of its body's name, else ``default``.
+    """
+    if mapping is None:
+        return np.arange(1, mj_model.ngeom + 1, dtype=np.int32)
+    out = np.full(mj_model.ngeom, default, dtype=np.int32)
+    for g in range(mj_model.ngeom):
+        name = mj_model.geom(g).name
+        body = mj_model.body(mj_model.geom_bodyid[g]).name
+        for key in (name, name.split(".", 1)[0], body):
+            if key and key in mapping:
+                out[g] = mapping[key]
+                break
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _Camera:
+    spec: CameraSpec
+    obj: str  # "camera" or "site": where the pose is read from
+    index: int  # camera / site id
+    rays: np.ndarray  # [p, 3] unit directions in the pose frame (MuJoCo camera or rig frame)
+    valid: np.ndarray | None  # [p] bool (dual fisheye image circles), None: all valid
+    shape: tuple[int, ...]  # output image shape without channels
+
+
+class Renderer:
+    """Ray-cast renderer of a fixed set of cameras of one MuJoCo model.
+
+    Args:
+      mj_model: the model the MJX data comes from (geom tables are taken from it once).
+      cameras: what to render; looked up by name in the model.
+      geom_class: [ngeom] class id per geom for ``seg`` (default :func:`segmentation_classes`:
+        geom id + 1).
+      exclude_bodies: names of bodies whose geoms are not drawn (e.g. a camera housing).
+      geom_groups: MuJoCo geom groups that are drawn (MuJoCo's viewer shows 0, 1, 2).
+      light_dir: direction in which the fixed light travels, world frame.
+
+    Geoms that are fully transparent (alpha 0) or in other groups are skipped. Visible geoms of
+    unsupported types (mesh, height field, SDF) raise a ValueError naming them.
+    """
+
+    def __init__(
+        self,
+        mj_model: mujoco.MjModel,
+        cameras: Sequence[CameraSpec],
+        *,
+        geom_class: np.ndarray | None = None,
+        exclude_bodies: Sequence[str] = (),
+        geom_groups: Sequence[int] = (0, 1, 2),
+        light_dir: Sequence[float] = DEFAULT_LIGHT_DIR,
+    ):
+        if not cameras:
+            raise ValueError("Renderer needs at least one CameraSpec")
+        names = [c.name for c in cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        self.cameras = tuple(cameras)
+        self._cams = tuple(self._camera(mj_model, c) for c in cameras)
+        if geom_class is None:
+            geom_class = segmentation_classes(mj_model)
+        geom_class = np.asarray(geom_class)
+        if geom_class.shape != (mj_model.ngeom,):
+            raise ValueError(
+                f"geom_class must have shape [ngeom] = [{mj_model.ngeom}], got {geom_class.shape}"
+            )
+        excluded = set()
+        for body in exclude_bodies:
+            bid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, body)
+            if bid < 0:
+                raise ValueError(f"exclude_bodies: no body named {body!r} in the model")
+            excluded.add(bid)
+
+        rgba = np.array(mj_model.geom_rgba, dtype=np.float32)
+        matid = np.asarray(mj_model.geom_matid)
+        use_mat = (matid >= 0) & np.all(np.isclose(rgba, MUJOCO_DEFAULT_RGBA), axis=1)
+        rgba[use_mat] = np.asarray(mj_model.mat_rgba)[matid[use_mat]]
+        visible = [
+            g
+            for g in range(mj_model.ngeom)
+            if rgba[g, 3] > 0
+            and int(mj_model.geom_group[g]) in set(geom_groups)
+            and int(mj_model.geom_bodyid[g]) not in excluded
+        ]
+        bad = [
+            mj_model.geom(g).name or f"#{g}"
+            for g in visible
+            if mj_model.geom_type[g] not in _SUPPORTED
+        ]
+        if bad:
+            raise ValueError(
+                f"Renderer draws primitive geoms only; these visible geoms are not primitives: "
+                f"{bad} (exclude their bodies or move them to a hidden group)"
+            )
+        self.geom_ids = np.array(visible, dtype=np.int32)  # [g] model geom ids that are drawn
+        self.num_geoms = len(visible)
+        gtype = np.asarray(mj_model.geom_type)[self.geom_ids]
+        # Per type: positions (within the drawn geoms) of the geoms of that type, static.
+        self._by_type = {t: np.nonzero(gtype == t)[0] for t in _SUPPORTED if np.any(gtype == t)}
+        self._gtype = jnp.asarray(gtype, jnp.int32)
+        self._size = jnp.asarray(np.asarray(mj_model.geom_size)[self.geom_ids], jnp.float32)
+        self._albedo = jnp.asarray(rgba[self.geom_ids, :3], jnp.float32)
+        self._class = jnp.asarray(geom_class[self.geom_ids], jnp.int32)
+        light = -np.asarray(light_dir, dtype=np.float64)
+        self._to_light = jnp.asarray(light / np.linalg.norm(light), jnp.float32)
+
+    # ----------------------------------------------------------------------------------------
+    # Setup
+
+    @staticmethod
+    def _camera(mj_model, spec: CameraSpec) -> _Camera:
+        cam_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, spec.pose_name)
+        site_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, spec.pose_name)
+        if spec.kind == "pinhole":
+            if cam_id < 0:
+                raise ValueError(
+                    f"pinhole camera {spec.name!r}: no camera named {spec.pose_name!r} in the model"
+                )
+            fovy = float(mj_model.cam_fovy[cam_id]) if spec.fovy is None else float(spec.fovy)
+            fov_x = 2.0 * math.atan(math.tan(math.radians(fovy) / 2.0) * spec.width / spec.height)
+            # spherical's camera frame (x forward, y left, z up) -> MuJoCo's (-z forward, -x
+            # left, +y up): (f, l, u) -> (-l, u, -f).
+            fwd_left_up = spherical.pinhole_rays(spec.height, spec.width, fov_x)
+            rays = np.stack([-fwd_left_up[..., 1], fwd_left_up[..., 2], -fwd_left_up[..., 0]], -1)
+            return _Camera(spec, "camera", cam_id, _flat(rays), None, (spec.height, spec.width))
+        if cam_id >= 0:
+            obj, index = "camera", cam_id
+        elif site_id >= 0:
+            obj, index = "site", site_id
+        else:
+            raise ValueError(
+                f"{spec.kind} camera {spec.name!r}: no camera or site named {spec.pose_name!r}"
+            )
+        if spec.kind == "erp":
+            rays = spherical.erp_rays(spec.height, spec.width)
+            return _Camera(spec, obj, index, _flat(rays), None, (spec.height, spec.width))
+        fov = math.radians(DEFAULT_FISHEYE_FOV_DEG if spec.fovy is None else spec.fovy)
+        rays, valid = spherical.dual_fisheye_rays(spec.height, fov)  # [2, S, S, 3], [S, S]
+        valid = np.broadcast_to(valid, rays.shape[:3])
+        return _Camera(
+            spec, obj, index, _flat(rays), valid.reshape(-1), (2, spec.height, spec.width)
+        )
+
+    # ----------------------------------------------------------------------------------------
+    # Rendering
+
+    def render(self, data) -> dict[str, dict[str, jax.Array]]:
+        """Images of every camera for one state (an ``mjx.Data``, or ``mujoco.MjData``).
+
+        Returns {camera name: {"rgb": uint8 [..., 3], "depth": float32 [...], "seg": int32 [...]}}
+        with [...] = [h, w] (pinhole, erp) or [2, S, S] (dual_fisheye). Pure and jittable.
+        """
+        geom_xpos = jnp.asarray(data.geom_xpos, jnp.float32)[self.geom_ids]  # [g, 3]
+        geom_xmat = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[self.geom_ids]
+        # Each camera's rays share its centre, so each camera gets its own cast (the geoms'
+        # local origins are then per geom, not per ray); shading runs once over all rays.
+        origins, dirs, ts, slots = [], [], [], []
+        for cam in self._cams:
+            if cam.obj == "camera":
+                pos = jnp.asarray(data.cam_xpos, jnp.float32)[cam.index]
+                mat = jnp.asarray(data.cam_xmat, jnp.float32).reshape(-1, 3, 3)[cam.index]
+            else:
+                pos = jnp.asarray(data.site_xpos, jnp.float32)[cam.index]
+                mat = jnp.asarray(data.site_xmat, jnp.float32).reshape(-1, 3, 3)[cam.index]
+            cam_dirs = jnp.asarray(cam.rays) @ mat.T  # [p_cam, 3] world
+            t, slot = self.cast(pos, cam_dirs, geom_xpos, geom_xmat)
+            dirs.append(cam_dirs)
+            origins.append(jnp.broadcast_to(pos, cam.rays.shape))
+            ts.append(t)
+            slots.append(slot)
+        rgb, depth, seg = self._shade(
+            jnp.concatenate(origins),
+            jnp.concatenate(dirs),
+            jnp.concatenate(ts),
+            jnp.concatenate(slots),
+            geom_xpos,
+            geom_xmat,
+        )
+        out = {}
+        start = 0
+        for cam in self._cams:
+            stop = start + cam.rays.shape[0]
+            c_rgb, c_depth, c_seg = rgb[start:stop], depth[start:stop], seg[start:stop]
+            if cam.valid is not None:
+                valid = jnp.asarray(cam.valid)
+                c_rgb = jnp.where(valid[:, None], c_rgb, 0)
+                c_depth = jnp.where(valid, c_depth, 0.0)
+                c_seg = jnp.where(valid, c_seg, 0)
+            out[cam.spec.name] = {
+                "rgb": c_rgb.reshape(cam.shape + (3,)),
+                "depth": c_depth.reshape(cam.shape),
+                "seg": c_seg.reshape(cam.shape),
+            }
+            start = stop
+        return out
+
+    def render_batch(self, data) -> dict[str, dict[str, jax.Array]]:
+        """:meth:`render` vmapped over a leading env axis of batched MJX data (jit it outside)."""
+        return jax.vmap(self.render)(data)
+
+    def cast(self, origins, dirs, geom_xpos, geom_xmat):
+        """Nearest hit of each ray: (t [p] metres, inf on a miss; slot [p] int32).
+
+        origins [p, 3] (or [3], shared), dirs [p, 3] unit, world frame; geom_xpos [g, 3] and
+        geom_xmat [g, 3, 3] of the drawn geoms (``geom_ids``), which ``slot`` indexes (its value
+        on a miss is meaningless).
+        """
+        shared = origins.ndim == 1
+        best_t = jnp.full(dirs.shape[:1], jnp.inf, jnp.float32)
+        best_slot = jnp.zeros(dirs.shape[:1], jnp.int32)
+        for gtype, slots in self._by_type.items():
+            slots_j = jnp.asarray(slots, jnp.int32)
+            mat = geom_xmat[slots_j]  # [gt, 3, 3]
+            centre = jnp.einsum("gji,gj->gi", mat, geom_xpos[slots_j])  # R^T x, [gt, 3]
+
+            # Local coordinates v_i = sum_j R_ji w_j, element-wise so XLA fuses them with the
+            # hit test and the reduction over geoms: [p, gt] per component.
+            def local(w, mat=mat):
+                return [
+                    w[:, 0:1] * mat[None, :, 0, i]
+                    + w[:, 1:2] * mat[None, :, 1, i]
+                    + w[:, 2:3] * mat[None, :, 2, i]
+                    for i in range(3)
+                ]
+
+            if shared:  # one origin: its local coordinates are per geom, [1, gt]
+                o_local = jnp.einsum("gji,j->gi", mat, origins) - centre
+                o = [o_local[None, :, i] for i in range(3)]
+            else:
+                o = [c - centre[None, :, i] for i, c in enumerate(local(origins))]
+            d = local(dirs)
+            t = _INTERSECT[gtype](o, d, self._size[slots_j].T[:, None, :])
+            t_min, k = _min_and_index(t)
+            closer = t_min < best_t
+            best_t = jnp.where(closer, t_min, best_t)
+            best_slot = jnp.where(closer, slots_j[k], best_slot)
+        return best_t, best_slot
+
+    def _shade(self, origins, dirs, t, slot, geom_xpos, geom_xmat):
+        """(rgb [p, 3] uint8, depth [p], seg [p]) of rays [p, 3] whose hits are t, slot [p]."""
+        hit = jnp.isfinite(t)
+        t_hit = jnp.where(hit, t, 0.0)
+        # Normal at the hit point, in the hit geom's frame, then in the world.
+        pos, mat = geom_xpos[slot], geom_xmat[slot]  # [p, 3], [p, 3, 3]
+        point = origins + t_hit[:, None] * dirs
+        local = jnp.einsum("pji,pj->pi", mat, point - pos)
+        normal = _local_normal(local, self._gtype[slot], self._size[slot])
+        normal = jnp.einsum("pij,pj->pi", mat, normal)
+        facing = jnp.sum(normal * dirs, axis=-1)
+        normal = jnp.where(facing[:, None] > 0, -normal, normal)  # towards the camera
+        lambert = jnp.maximum(jnp.sum(normal * self._to_light, axis=-1), 0.0)
+        shade = AMBIENT + DIFFUSE * lambert + HEADLIGHT * jnp.abs(facing)
+        color = self._albedo[slot] * shade[:, None]
+        rgb = jnp.where(hit[:, None], jnp.clip(color * 255.0 + 0.5, 0.0, 255.0), 0.0)
+        seg = jnp.where(hit, self._class[slot], 0)
+        return rgb.astype(jnp.uint8), t_hit.astype(jnp.float32), seg.astype(jnp.int32)
+
+
+def _min_and_index(t):
+    """Row minimum and its column of t [p, g] in one variadic reduction (no [p, g] gather)."""
+    index = jax.lax.broadcasted_iota(jnp.int32, t.shape, 1)
+
+    def pick(a, b):
+        take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] <= b[1]))
+        return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
+
+    return jax.lax.reduce((t, index), (jnp.float32(jnp.inf), jnp.int32(0)), pick, (1,))
+
+
+def _flat(rays) -> np.ndarray:
+    return np.asarray(rays, dtype=np.float32).reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# Ray-primitive intersection in the geom frame. o: 3 arrays [1, g] (origin), d: 3 arrays [p, g]
+# (unit direction), s: 3 arrays [1, g] (geom_size). Return t [p, g]: the nearest hit > _EPS,
+# inf on a miss.
+
+
+def _first_root(a, b, c):
+    """Smallest root > _EPS of a t² + 2 b t + c = 0 (a > 0); inf if none."""
+    disc = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    safe_a = jnp.maximum(a, 1e-12)
+    t0 = (-b - sq) / safe_a
+    t1 = (-b + sq) / safe_a
+    t = jnp.where(t0 > _EPS, t0, jnp.where(t1 > _EPS, t1, jnp.inf))
+    return jnp.where((disc >= 0.0) & (a > 1e-12), t, jnp.inf)
+
+
+def _sphere_at(o, d, radius, z_center):
+    oz = o[2] - z_center
+    b = o[0] * d[0] + o[1] * d[1] + oz * d[2]
+    c = o[0] * o[0] + o[1] * o[1] + oz * oz - radius * radius
+    return _first_root(jnp.ones_like(b), b, c)
+
+
+def _cylinder_side(o, d, radius, half):
+    """Hit of the infinite cylinder x² + y² = r², kept where |z| ≤ half."""
+    a = d[0] * d[0] + d[1] * d[1]
+    b = o[0] * d[0] + o[1] * d[1]
+    c = o[0] * o[0] + o[1] * o[1] - radius * radius
+    disc = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    safe_a = jnp.maximum(a, 1e-12)
+    ok = (disc >= 0.0) & (a > 1e-12)
+    best = jnp.inf
+    for root in ((-b - sq) / safe_a, (-b + sq) / safe_a):  # nearer root first
+        z = o[2] + root * d[2]
+        good = ok & (root > _EPS) & (jnp.abs(z) <= half)
+        best = jnp.where(good & ~jnp.isfinite(best), root, best)
+    return best
+
+
+def _plane(o, d, s):
+    # One-sided like MuJoCo's planes: seen only from the +z side. size[0] or [1] = 0: infinite.
+    t = -o[2] / jnp.where(jnp.abs(d[2]) > 1e-12, d[2], -1e-12)
+    x = o[0] + t * d[0]
+    y = o[1] + t * d[1]
+    inside = ((s[0] <= 0) | (jnp.abs(x) <= s[0])) & ((s[1] <= 0) | (jnp.abs(y) <= s[1]))
+    good = (o[2] > 0) & (d[2] < 0) & (t > _EPS) & inside
+    return jnp.where(good, t, jnp.inf)
+
+
+def _sphere(o, d, s):
+    return _sphere_at(o, d, s[0], 0.0)
+
+
+def _ellipsoid(o, d, s):
+    os_ = [o[i] / s[i] for i in range(3)]
+    ds_ = [d[i] / s[i] for i in range(3)]
+    a = ds_[0] ** 2 + ds_[1] ** 2 + ds_[2] ** 2
+    b = os_[0] * ds_[0] + os_[1] * ds_[1] + os_[2] * ds_[2]
+    c = os_[0] ** 2 + os_[1] ** 2 + os_[2] ** 2 - 1.0
+    return _first_root(a, b, c)
+
+
+def _capsule(o, d, s):
+    radius, half = s[0], s[1]
+    t = _cylinder_side(o, d, radius, half)
+    t = jnp.minimum(t, _sphere_at(o, d, radius, half))
+    return jnp.minimum(t, _sphere_at(o, d, radius, -half))
+
+
+def _cylinder(o, d, s):
+    radius, half = s[0], s[1]
+    t = _cylinder_side(o, d, radius, half)
+    safe_dz = jnp.where(jnp.abs(d[2]) > 1e-12, d[2], 1e-12)
+    for z_cap in (half, -half):
+        tc = (z_cap - o[2]) / safe_dz
+        x = o[0] + tc * d[0]
+        y = o[1] + tc * d[1]
+        good = (tc > _EPS) & (x * x + y * y <= radius * radius)
+        t = jnp.minimum(t, jnp.where(good, tc, jnp.inf))
+    return t
+
+
+def _box(o, d, s):
+    near = -jnp.inf
+    far = jnp.inf
+    for i in range(3):
+        inv = 1.0 / jnp.where(jnp.abs(d[i]) > 1e-12, d[i], 1e-12)
+        t1 = (-s[i] - o[i]) * inv
+        t2 = (s[i] - o[i]) * inv
+        near = jnp.maximum(near, jnp.minimum(t1, t2))
+        far = jnp.minimum(far, jnp.maximum(t1, t2))
+    t = jnp.where(near > _EPS, near, far)  # from inside a box, its far wall
+    return jnp.where((near <= far) & (t > _EPS), t, jnp.inf)
+
+
+_INTERSECT = {
+    _PLANE: _plane,
+    _SPHERE: _sphere,
+    _CAPSULE: _capsule,
+    _ELLIPSOID: _ellipsoid,
+    _CYLINDER: _cylinder,
+    _BOX: _box,
+}
+
+
+def _local_normal(p, gtype, size):
+    """Outward normal [p, 3] at surface points p [p, 3] (geom frame) of geoms of type [p]."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    s0, s1 = size[:, 0], size[:, 1]
+    zero, one = jnp.zeros_like(x), jnp.ones_like(x)
+    plane = jnp.stack([zero, zero, one], -1)
+    sphere = p
+    ellipsoid = p / jnp.maximum(size * size, 1e-12)
+    capsule = jnp.stack([x, y, z - jnp.clip(z, -s1, s1)], -1)
+    on_cap = jnp.abs(jnp.abs(z) - s1) < jnp.abs(jnp.sqrt(x * x + y * y) - s0)
+    cylinder = jnp.where(
+        on_cap[:, None], jnp.stack([zero, zero, jnp.sign(z)], -1), jnp.stack([x, y, zero], -1)
+    )
+    ratio = jnp.abs(p) / jnp.maximum(size, 1e-9)
+    axis = jnp.argmax(ratio, axis=-1)
+    box = jax.nn.one_hot(axis, 3, dtype=p.dtype) * jnp.sign(p)
+    normal = plane
+    for gt, n in (
+        (_SPHERE, sphere),
+        (_ELLIPSOID, ellipsoid),
+        (_CAPSULE, capsule),
+        (_CYLINDER, cylinder),
+        (_BOX, box),
+    ):
+        normal = jnp.where((gtype == gt)[:, None], n, normal)
+    norm = jnp.linalg.norm(normal, axis=-1, keepdims=True)
+    return normal / jnp.maximum(norm, 1e-12)
