@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -71,6 +72,9 @@ def run(
     mngr = checkpoint.manager(run_dir / "checkpoints", keep=cfg.keep)
     if data is None:
         data, norm_stats = make_data(cfg, trainer.local_batch_size)
+        if norm_stats is not None:
+            norm_stats = {k: v.to_json() for k, v in norm_stats.items()}
+            _copy_assets(cfg, run_dir, norm_stats)
     else:
         norm_stats = None
 
@@ -96,7 +100,7 @@ def run(
             frozen=jax.tree.map(lambda a, b: a.astype(b.dtype), frozen, fresh.frozen),
             opt_state=opt_state,
         )
-        data.set_state(meta["loader_state"])
+        data.set_state(_loader_state_from_json(meta["loader_state"]))
         print(f"resumed {run_dir} at step {start}", flush=True)
     else:
         state = trainer.init_state()
@@ -151,7 +155,7 @@ def run(
                     "step": step,
                     "config": json.loads(config_json),
                     "norm_stats": norm_stats,
-                    "loader_state": data.get_state(),
+                    "loader_state": _loader_state_to_json(data.get_state()),
                 }
                 checkpoint.save(mngr, step, state.params, state.opt_state, meta)
                 last_saved = step
@@ -162,6 +166,30 @@ def run(
         if tb is not None:
             tb.close()
     return {"step": step, "losses": history, "run_dir": str(run_dir)}
+
+
+def _loader_state_to_json(state) -> dict:
+    """Loader states are bytes (grain) or JSON values (synthetic); the meta file is JSON."""
+    if isinstance(state, bytes):
+        return {"bytes": state.decode("utf-8")}
+    return {"json": state}
+
+
+def _loader_state_from_json(obj: dict):
+    return obj["bytes"].encode("utf-8") if "bytes" in obj else obj["json"]
+
+
+def _copy_assets(cfg: TrainConfig, run_dir: Path, norm_stats: dict) -> None:
+    """Keep what inference needs beside the checkpoints: norm stats and the tokenizer."""
+    if jax.process_index() != 0:
+        return
+    assets = run_dir / "assets"
+    assets.mkdir(exist_ok=True)
+    (assets / "norm_stats.json").write_text(json.dumps({"norm_stats": norm_stats}))
+    root = Path(cfg.data.dataset)
+    tokenizer = Path(cfg.data.tokenizer) if cfg.data.tokenizer else root / "tokenizer.model"
+    if tokenizer.exists():
+        shutil.copyfile(tokenizer, assets / "tokenizer.model")
 
 
 def _tensorboard(run_dir: Path):

@@ -1,0 +1,267 @@
+"""Closed-loop evaluation in batched MJX: SCR, SR, per-stage curves, Wilson 95% intervals.
+
+`python -m experiments.evaluate --checkpoint DIR [DIR ...] --task T [--trials N]
+    [--setting S ...] [--envs N] [--steps-per-chunk 8] [--out DIR]`
+
+For every checkpoint × spatial setting, N trials run as batches of `--envs` parallel MJX envs:
+the policy sees the three local views, the ERP panorama and the state, predicts a 32-step
+chunk, the envs execute `--steps-per-chunk` of it (relative actions made absolute by the
+policy's output transform), repeat until the episode ends. Writes `results.json`, a per-stage
+bar chart `stages_<task>.png` (bars: stage completion; dashed: cumulative success, as the
+paper's Wipe Table figure) and `rollouts_<task>.mp4` (panorama and local views side by side).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from experiments import serve
+from panovla_jax.policy import load_policy
+from sim import metrics
+from sim.env import Env
+from sim.rollout import ClosedLoop
+from sim.tasks import get_task
+
+
+def policy_fn_for(policy):
+    """The rollout's policy_fn over the Policy's batched raw-observation interface."""
+
+    def fn(obs: dict) -> np.ndarray:
+        n = obs["state"].shape[0]
+        raws = [
+            {
+                "images": {c: v[i] for c, v in obs["images"].items()},
+                "pano": obs["pano"][i],
+                "state": obs["state"][i],
+                "prompt": obs["instruction"][i],
+            }
+            for i in range(n)
+        ]
+        return policy.infer_batch(raws)["actions"]
+
+    return fn
+
+
+def load(checkpoint: str, num_steps: int):
+    """The checkpoint's policy with its training transforms (norm stats, tokenizer)."""
+    return load_policy(checkpoint, serve.make_transforms_factory(checkpoint), num_steps=num_steps)
+
+
+def evaluate_checkpoint(
+    checkpoint: str,
+    task: str,
+    *,
+    trials: int,
+    settings: list[str],
+    envs: int,
+    steps_per_chunk: int,
+    max_steps: int | None,
+    seed: int,
+    num_steps: int = 10,
+    video_envs: int = 0,
+    progress: bool = True,
+) -> dict:
+    policy = load(checkpoint, num_steps)
+    cfg = policy.config
+    fn = policy_fn_for(policy)
+    stage_names = get_task(task).stages
+    per_setting, frames = {}, []
+    timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
+    for setting in settings:
+        env = Env(task, num_envs=min(envs, trials), setting=setting, max_steps=max_steps)
+        loop = ClosedLoop(env, image_size=cfg.image_size[0], pano_height=cfg.pano_size[0])
+        completed = []
+        batches = -(-trials // env.num_envs)
+        for b in tqdm(
+            range(batches), desc=f"{Path(checkpoint).name} {task}/{setting}", disable=not progress
+        ):
+            rng = jax.random.fold_in(jax.random.key(seed), b)
+            res = loop.run(
+                fn, rng, steps_per_chunk=steps_per_chunk, video_envs=video_envs if not frames else 0
+            )
+            frames = frames or res.frames
+            completed.append(res.stages)
+            timing["policy_s"] += res.policy_s
+            timing["sim_s"] += res.sim_s
+            timing["render_s"] += res.render_s
+            timing["env_steps"] += res.steps * env.num_envs
+        stages = np.concatenate(completed)[:trials]
+        per_setting[setting] = metrics.evaluate(stages, stage_names)
+    overall = _pool(per_setting, stage_names)
+    return {
+        "checkpoint": str(checkpoint),
+        "method": cfg.method,
+        "task": task,
+        "overall": overall,
+        "settings": {s: r.to_dict() for s, r in per_setting.items()},
+        "timing": timing,
+        "frames": frames,
+    }
+
+
+def _pool(per_setting: dict, stage_names) -> dict:
+    """SCR/SR over every trial of every setting (trial-weighted)."""
+    n = sum(r.num_trials for r in per_setting.values())
+    sr = sum(r.sr * r.num_trials for r in per_setting.values()) / n
+    scr = sum(r.scr * r.num_trials for r in per_setting.values()) / n
+    successes = round(sr * n)
+    stage_rate = [
+        sum(r.stage_rate[k] * r.num_trials for r in per_setting.values()) / n
+        for k in range(len(stage_names))
+    ]
+    cumulative = [
+        sum(r.cumulative[k] * r.num_trials for r in per_setting.values()) / n
+        for k in range(len(stage_names))
+    ]
+    return {
+        "num_trials": n,
+        "sr": sr,
+        "sr_ci": list(metrics.wilson_interval(successes, n)),
+        "scr": scr,
+        "stage_names": list(stage_names),
+        "stage_rate": stage_rate,
+        "stage_ci": [list(metrics.wilson_interval(round(p * n), n)) for p in stage_rate],
+        "cumulative": cumulative,
+    }
+
+
+def plot_stages(results: list[dict], path: Path) -> None:
+    """Per-stage completion bars per method, cumulative success as dashed lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = results[0]["overall"]["stage_names"]
+    x = np.arange(len(names))
+    width = 0.8 / len(results)
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(names), 3.4))
+    for i, r in enumerate(results):
+        o = r["overall"]
+        label = f"{r['method']} ({Path(r['checkpoint']).name})"
+        err = np.array(o["stage_ci"]).T
+        yerr = np.abs(err - np.array(o["stage_rate"])[None])
+        bars = ax.bar(
+            x + (i - (len(results) - 1) / 2) * width,
+            o["stage_rate"],
+            width,
+            yerr=yerr,
+            capsize=2,
+            label=label,
+            alpha=0.8,
+        )
+        ax.plot(x, o["cumulative"], "--o", color=bars[0].get_facecolor(), ms=3)
+    ax.set_xticks(x, names, rotation=15)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("stage completion")
+    ax.set_title(f"{results[0]['task']}: stages (bars) and cumulative success (dashed)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
+    import imageio.v2 as imageio
+
+    with imageio.get_writer(path, fps=fps, codec="libx264", quality=7) as w:
+        for f in frames:
+            w.append_data(f)
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| method | checkpoint | trials | SCR | SR (95% CI) |", "|---|---|---|---|---|"]
+    for r in results:
+        o = r["overall"]
+        lo, hi = o["sr_ci"]
+        lines.append(
+            f"| {r['method']} | {Path(r['checkpoint']).name} | {o['num_trials']} | "
+            f"{100 * o['scr']:.1f}% | {100 * o['sr']:.1f}% ({100 * lo:.0f}–{100 * hi:.0f}%) |"
+        )
+    return "\n".join(lines)
+
+
+def run(args) -> list[dict]:
+    task = get_task(args.task)
+    settings = args.setting or list(task.settings)
+    unknown = [s for s in settings if s not in task.settings]
+    if unknown:
+        raise ValueError(f"task {args.task} has settings {list(task.settings)}, not {unknown}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for ckpt in args.checkpoint:
+        t0 = time.time()
+        r = evaluate_checkpoint(
+            ckpt,
+            args.task,
+            trials=args.trials,
+            settings=settings,
+            envs=args.envs,
+            steps_per_chunk=args.steps_per_chunk,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            num_steps=args.num_steps,
+            video_envs=args.video_envs,
+        )
+        r["wall_s"] = time.time() - t0
+        t = r["timing"]
+        t["env_steps_per_s"] = t["env_steps"] / max(
+            t["policy_s"] + t["sim_s"] + t["render_s"], 1e-9
+        )
+        results.append(r)
+    frames = next((r["frames"] for r in results if r["frames"]), [])
+    if frames:
+        write_video(frames, out / f"rollouts_{args.task}.mp4", fps=25 / args.steps_per_chunk)
+    for r in results:
+        r.pop("frames")
+    plot_stages(results, out / f"stages_{args.task}.png")
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.md").write_text(table(results) + "\n")
+    return results
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", nargs="+", required=True, help="run directories")
+    p.add_argument("--task", required=True)
+    p.add_argument("--trials", type=int, default=15, help="trials per spatial setting")
+    p.add_argument("--setting", nargs="*", help="spatial settings (default: all of the task)")
+    p.add_argument("--envs", type=int, default=16, help="parallel envs per batch")
+    p.add_argument("--steps-per-chunk", type=int, default=8)
+    p.add_argument("--max-steps", type=int, default=None, help="episode length (task default)")
+    p.add_argument("--num-steps", type=int, default=10, help="flow steps per chunk")
+    p.add_argument("--video-envs", type=int, default=2, help="envs shown in the mp4 (0: none)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/eval")
+    args = p.parse_args(argv)
+    for ckpt in args.checkpoint:
+        if not Path(ckpt).exists():
+            print(f"error: no checkpoint directory {ckpt}", file=sys.stderr)
+            return 2
+    try:
+        results = run(args)
+    except (ValueError, FileNotFoundError, KeyError, serve.ServeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(table(results))
+    for r in results:
+        t = r["timing"]
+        print(
+            f"{Path(r['checkpoint']).name}: {t['env_steps']} env-steps, policy {t['policy_s']:.1f}"
+            f" s, sim {t['sim_s']:.1f} s, render {t['render_s']:.1f} s"
+        )
+    print(f"wrote {args.out}/results.json, stages_{args.task}.png, rollouts_{args.task}.mp4")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
