@@ -1,0 +1,185 @@
+"""Collect scripted-expert demonstrations of a task into a dataset.
+
+    python -m experiments.collect --task move_pen --episodes 100 --out runs/data/move_pen
+
+Each attempt resets the plain-MuJoCo env from its own key (``fold_in(key(seed), attempt)``), runs
+the task's scripted expert until success or ``--max-steps``, then renders every frame's three
+local views and ERP panorama with ``sim.render`` (per frame from the recorded body, geom and
+camera poses: on the CPU this beats both ``mjx.put_data`` per frame and vmapping frames in
+batches) and writes the episode — absolute actions, stage annotations, the spatial setting and
+the panorama's ground-truth depth and segmentation as extras ``pano_depth`` / ``pano_seg`` —
+with ``data_pipeline.writer.DatasetWriter``. Failed attempts are dropped unless
+``--failures-out`` names a second dataset for them (their unfinished stages have frame -1).
+Without ``--setting`` the attempts cycle through the task's spatial settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import typing
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from data_pipeline.schema import Episode
+from data_pipeline.writer import DatasetWriter
+from panovla_jax import embodiment
+from sim.env import MujocoEnv, make_renderer
+from sim.experts import ArmIK, make_expert, run_episode
+from sim.tasks import TASKS, get_task
+
+
+class FramePoses(typing.NamedTuple):
+    """The poses the renderer reads from one frame's state (a pytree of arrays)."""
+
+    geom_xpos: np.ndarray  # [ngeom, 3]
+    geom_xmat: np.ndarray  # [ngeom, 9]
+    cam_xpos: np.ndarray  # [ncam, 3]
+    cam_xmat: np.ndarray  # [ncam, 9]
+    site_xpos: np.ndarray  # [nsite, 3]
+    site_xmat: np.ndarray  # [nsite, 9]
+
+
+def frame_poses(data) -> FramePoses:
+    """Copy of the render-relevant poses of an ``MjData`` (float32)."""
+    return FramePoses(*(np.array(getattr(data, f), np.float32) for f in FramePoses._fields))
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, help=f"one of: {', '.join(TASKS)}")
+    p.add_argument("--episodes", type=int, required=True, help="number of expert attempts")
+    p.add_argument("--out", required=True, help="dataset root for the successful episodes")
+    p.add_argument("--setting", default=None, help="spatial setting (default: cycle all)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the reset keys")
+    p.add_argument("--image-size", type=int, default=224, help="side of the local views (px)")
+    p.add_argument("--pano-height", type=int, default=128, help="ERP height H ([H, 2H])")
+    p.add_argument("--max-steps", type=int, default=None, help="episode limit (25 Hz steps)")
+    p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
+    p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
+    p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100")
+    p.add_argument("--append", action="store_true", help="add to existing datasets")
+    args = p.parse_args(argv)
+    if args.task not in TASKS:
+        p.error(f"unknown task {args.task!r}; known tasks: {', '.join(TASKS)}")
+    task = get_task(args.task)
+    if args.setting is not None and args.setting not in task.settings:
+        p.error(f"task {args.task!r} has no setting {args.setting!r}; known: {task.settings}")
+    if args.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.image_size < 8 or args.pano_height < 8:
+        p.error("--image-size and --pano-height must be at least 8 pixels")
+    if args.max_steps is not None and args.max_steps < 1:
+        p.error(f"--max-steps must be >= 1, got {args.max_steps}")
+    return args
+
+
+class Collector:
+    """Runs expert attempts of one task and turns them into schema episodes."""
+
+    def __init__(self, task_name: str, *, image_size: int, pano_height: int, max_steps=None):
+        self.task = get_task(task_name)
+        self.env = MujocoEnv(task_name, max_steps=max_steps)
+        self.expert = make_expert(self.env, ArmIK())
+        renderer = make_renderer(
+            self.env.model, self.env.sim.geom_class, image_size, pano_height,
+            embodiment.LOCAL_CAMERAS,
+        )  # fmt: skip
+        self._render = jax.jit(renderer.render)
+
+    def attempt(self, key, setting: str) -> dict:
+        """One expert rollout (``run_episode``'s record, with the poses of every frame)."""
+        return run_episode(
+            self.env, self.expert, key, setting=setting, record=True,
+            frame_hook=lambda env: frame_poses(env.data),
+        )  # fmt: skip
+
+    def episode(self, rollout: dict, setting: str) -> Episode:
+        """Render every frame and assemble the schema episode."""
+        images = {cam: [] for cam in embodiment.LOCAL_CAMERAS}
+        pano, depth, seg = [], [], []
+        poses = rollout["frames"]
+        for frame in poses:
+            out = jax.device_get(self._render(frame))
+            for cam in embodiment.LOCAL_CAMERAS:
+                images[cam].append(out[cam]["rgb"])
+            p = out[embodiment.PANO_CAMERA]
+            pano.append(p["rgb"])
+            depth.append(p["depth"])
+            seg.append(p["seg"].astype(np.uint8))
+        t = len(poses)
+        return Episode(
+            images={cam: np.stack(v) for cam, v in images.items()},
+            pano=np.stack(pano),
+            state=rollout["states"],
+            action=rollout["actions"],
+            timestamp=np.arange(t, dtype=np.float64) * embodiment.CONTROL_DT,
+            instruction=self.task.instruction(setting),
+            task=self.task.name,
+            spatial_setting=setting,
+            stages=self.task.stages,
+            stage_frames=tuple(int(f) for f in rollout["stage_frames"]),
+            extras={
+                "pano_depth": np.stack(depth).astype(np.float32),
+                "pano_seg": np.stack(seg),
+            },
+        )
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    collector = Collector(
+        args.task,
+        image_size=args.image_size,
+        pano_height=args.pano_height,
+        max_steps=args.max_steps,
+    )
+    task = collector.task
+    settings = [args.setting] if args.setting else list(task.settings)
+    base_key = jax.random.key(args.seed)
+    tally = {s: [0, 0] for s in settings}  # setting -> [successes, attempts]
+    frames = 0
+    sim_time = render_time = 0.0
+    writer_opts = dict(
+        shard_size=args.shard_size, jpeg_quality=args.jpeg_quality, append=args.append
+    )
+    failures = DatasetWriter(args.failures_out, **writer_opts) if args.failures_out else None
+    with DatasetWriter(args.out, **writer_opts) as writer:
+        bar = tqdm(range(args.episodes), desc=f"collect {args.task}", unit="ep")
+        for i in bar:
+            setting = settings[i % len(settings)]
+            t0 = time.perf_counter()
+            rollout = collector.attempt(jax.random.fold_in(base_key, i), setting)
+            t1 = time.perf_counter()
+            sim_time += t1 - t0
+            ok = bool(rollout["success"])
+            tally[setting][0] += ok
+            tally[setting][1] += 1
+            target = writer if ok else failures
+            if target is not None:
+                target.add_episode(collector.episode(rollout, setting))
+                frames += len(rollout["frames"])
+                render_time += time.perf_counter() - t1
+            done = sum(s for s, _ in tally.values())
+            bar.set_postfix(success=f"{done}/{i + 1}")
+    if failures is not None:
+        failures.close()
+    print(f"task {args.task}: {args.episodes} attempts")
+    for s, (ok, n) in tally.items():
+        print(f"  {s:>12}: {ok}/{n} succeeded ({100.0 * ok / n:.1f}%)")
+    total_ok = sum(ok for ok, _ in tally.values())
+    print(f"  {'all':>12}: {total_ok}/{args.episodes} ({100.0 * total_ok / args.episodes:.1f}%)")
+    print(
+        f"expert rollouts {sim_time:.1f} s ({args.episodes / max(sim_time, 1e-9):.2f} episodes/s); "
+        f"rendered + written {frames} frames in {render_time:.1f} s "
+        f"({frames / max(render_time, 1e-9):.2f} frames/s)"
+    )
+    print(f"wrote {writer.num_episodes} episodes to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

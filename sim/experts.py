@@ -1,0 +1,537 @@
+"""Scripted experts: solve each task from privileged state in the plain-MuJoCo env.
+
+An expert reads object poses straight from ``MujocoEnv`` (the privileged state) and emits the
+env's 17-D absolute action at 25 Hz. Each is a script of motion primitives, written as Python
+generators that yield one action per control step:
+
+- ``drive``: a holonomic P-controller that takes the base to a world pose (x, y, yaw),
+  commanding the robot-frame (v_x, v_y, ω) the env expects; the arm targets stay put, so a held
+  object (or a grasped curtain handle, or a cloth pressed on a table) travels with the base;
+- ``move_tcp``: a straight-line Cartesian motion of one gripper's tool-centre point (position
+  interpolated, orientation slerped) at a capped speed, with joint targets from mink
+  differential IK on the robot's own model (base and the other arm frozen, joint limits on);
+- ``grip`` / ``hold``: change a gripper command and wait.
+
+Targets come from the scene at the moment a primitive starts, so the scripts adapt to the
+randomised layouts. Shapes: actions are [17] float32 in ``embodiment.ACTION`` layout.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Iterator
+
+import mink
+import numpy as np
+
+from panovla_jax import embodiment
+from panovla_jax.robot import mjcf as robot_mjcf
+from sim.env import MujocoEnv
+from sim.tasks import move_block, move_pen, open_curtain, wipe_table
+from sim.tasks.base import quat_yaw
+
+DT = embodiment.CONTROL_DT
+ARM_MOUNT_Y = {arm: robot_mjcf.ARM_MOUNT_POS[arm][1] for arm in embodiment.ARMS}
+# Where (base frame) the experts like to grasp from above: in front of the arm's mount.
+REACH_X = 0.52
+# Per-step cap of an arm joint target change: the embodiment's joint speed limit.
+MAX_JOINT_STEP = embodiment.PIPER_JOINT_VELOCITY_LIMIT * DT
+
+
+def wrap(angle):
+    """Angle wrapped into [-pi, pi)."""
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def topdown_rotation(finger_dir_xy) -> np.ndarray:
+    """Site rotation [3, 3] approaching straight down with the fingers opening along a
+    horizontal direction (site z = -world z, site y = the finger direction)."""
+    y = np.array([finger_dir_xy[0], finger_dir_xy[1], 0.0])
+    y /= np.linalg.norm(y)
+    z = np.array([0.0, 0.0, -1.0])
+    return np.stack([np.cross(y, z), y, z], axis=1)
+
+
+def forward_rotation(yaw: float) -> np.ndarray:
+    """Site rotation approaching horizontally along ``yaw``, fingers opening horizontally."""
+    z = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    y = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    return np.stack([np.cross(y, z), y, z], axis=1)
+
+
+def yaw_of_rotation(rot: np.ndarray) -> float:
+    """Angle of the site y axis (finger direction) in the world xy plane."""
+    return float(np.arctan2(rot[1, 1], rot[0, 1]))
+
+
+class ArmIK:
+    """Differential IK (mink) of one arm's TCP site on the robot-only model."""
+
+    def __init__(self):
+        self.model = robot_mjcf.robot_model()
+        self.configuration = mink.Configuration(self.model)
+        self._q = robot_mjcf.home_qpos(self.model)
+        self._base_qpos = np.array([self.model.joint(j).qposadr[0] for j in embodiment.BASE_JOINTS])
+        self._arm_qpos = np.array([self.model.joint(j).qposadr[0] for j in embodiment.ARM_JOINTS])
+        self._tasks, self._freeze = {}, {}
+        for arm in embodiment.ARMS:
+            frame = mink.FrameTask(
+                f"{arm}_gripper_site", "site", position_cost=1.0, orientation_cost=0.3
+            )
+            posture = mink.PostureTask(self.model, cost=1e-3)
+            posture.set_target(self._q)
+            self._tasks[arm] = (frame, posture)
+            moving = {self.model.joint(j).dofadr[0] for j in embodiment.arm_joint_names(arm)}
+            frozen = [i for i in range(self.model.nv) if i not in moving]
+            self._freeze[arm] = mink.DofFreezingTask(self.model, dof_indices=frozen)
+        self._limits = [mink.ConfigurationLimit(self.model)]
+
+    def _load(self, base_pose, arm_q):
+        q = self._q.copy()
+        q[self._base_qpos] = base_pose
+        q[self._arm_qpos] = arm_q
+        self.configuration.update(q)
+
+    def tcp(self, arm: str, base_pose, arm_q) -> tuple[np.ndarray, np.ndarray]:
+        """World (position [3], rotation [3, 3]) of the TCP for the given base and arm joints."""
+        self._load(base_pose, arm_q)
+        pose = self.configuration.get_transform_frame_to_world(f"{arm}_gripper_site", "site")
+        return pose.translation(), pose.rotation().as_matrix()
+
+    def solve(self, arm, base_pose, arm_q, pos, rot, iterations: int = 4) -> np.ndarray:
+        """Arm joint targets [12] moving ``arm``'s TCP toward (pos, rot), from ``arm_q`` [12]."""
+        self._load(base_pose, arm_q)
+        frame, posture = self._tasks[arm]
+        frame.set_target(
+            mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(rot), np.asarray(pos))
+        )
+        for _ in range(iterations):
+            v = mink.solve_ik(
+                self.configuration, [frame, posture], 1.0, solver="daqp", damping=1e-3,
+                limits=self._limits, constraints=[self._freeze[arm]],
+            )  # fmt: skip
+            self.configuration.integrate_inplace(v, 1.0)
+        return self.configuration.q[self._arm_qpos].copy()
+
+
+class Expert(abc.ABC):
+    """Base class: the motion primitives and the action bookkeeping of a scripted expert."""
+
+    def __init__(self, env: MujocoEnv, ik: ArmIK | None = None):
+        self.env = env
+        self.ik = ik or ArmIK()
+        self._plan: Iterator[np.ndarray] | None = None
+
+    # ---- public --------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Start a new script; call after ``env.reset``."""
+        d, idx = self.env.data, self.env.index
+        self.q = np.array(d.qpos[idx.arm_qpos], dtype=np.float64)  # arm joint targets [12]
+        self.grip = np.zeros(2)  # gripper commands (left, right)
+        self.base_cmd = np.zeros(3)
+        self._plan = self.script()
+        self.finished = False
+
+    def act(self) -> np.ndarray:
+        """The next action [17]; holds still once the script has run out."""
+        if self._plan is None:
+            raise RuntimeError("call reset() before act()")
+        try:
+            return next(self._plan)
+        except StopIteration:
+            self.finished = True
+            self.base_cmd = np.zeros(3)
+            return self._action()
+
+    @abc.abstractmethod
+    def script(self) -> Iterator[np.ndarray]:
+        """The task's script: a generator of actions [17], one per control step."""
+
+    # ---- state -----------------------------------------------------------------------------
+    def base_pose(self) -> np.ndarray:
+        return np.array(self.env.data.qpos[self.env.index.base_qpos])
+
+    def body_pos(self, name: str) -> np.ndarray:
+        return np.array(self.env.data.body(name).xpos)
+
+    def body_yaw(self, name: str) -> float:
+        return float(quat_yaw(self.env.data.body(name).xquat))
+
+    def tcp_world(self, arm: str) -> np.ndarray:
+        return np.array(self.env.data.site(f"{arm}_gripper_site").xpos)
+
+    def _action(self) -> np.ndarray:
+        a = np.zeros(embodiment.ACTION_DIM, np.float32)
+        a[embodiment.ACTION.arm] = self.q
+        a[embodiment.ACTION.gripper] = self.grip
+        a[embodiment.ACTION.base] = self.base_cmd
+        return a
+
+    # ---- primitives ------------------------------------------------------------------------
+    def hold(self, steps: int) -> Iterator[np.ndarray]:
+        self.base_cmd = np.zeros(3)
+        for _ in range(steps):
+            yield self._action()
+
+    def grip_cmd(self, arm: str, closed: bool, steps: int = 12) -> Iterator[np.ndarray]:
+        self.grip[embodiment.ARMS.index(arm)] = 1.0 if closed else 0.0
+        yield from self.hold(steps)
+
+    def drive(
+        self,
+        goal,
+        *,
+        v_max: float = 0.6,
+        w_max: float = 2.0,
+        tol_xy: float = 0.008,
+        tol_yaw: float = 0.015,
+        max_steps: int = 250,
+    ) -> Iterator[np.ndarray]:
+        """Take the base to the world pose ``goal`` (x, y, yaw)."""
+        goal = np.asarray(goal, dtype=np.float64)
+        gain, w_gain = 3.0, 4.0
+        for _ in range(max_steps):
+            pose = self.base_pose()
+            err = goal[:2] - pose[:2]
+            err_yaw = wrap(goal[2] - pose[2])
+            qvel = self.env.data.qvel[self.env.index.base_dof]
+            if (
+                np.linalg.norm(err) < tol_xy
+                and abs(err_yaw) < tol_yaw
+                and np.linalg.norm(qvel[:2]) < 0.05
+                and abs(qvel[2]) < 0.1
+            ):
+                break
+            v = gain * err
+            speed = np.linalg.norm(v)
+            if speed > v_max:
+                v *= v_max / speed
+            c, s = np.cos(pose[2]), np.sin(pose[2])
+            w = float(np.clip(w_gain * err_yaw, -w_max, w_max))
+            self.base_cmd = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], w])
+            yield self._action()
+        self.base_cmd = np.zeros(3)
+
+    def move_tcp(
+        self,
+        arm: str,
+        pos,
+        rot,
+        *,
+        speed: float = 0.3,
+        settle_tol: float = 0.006,
+        max_settle: int = 12,
+    ) -> Iterator[np.ndarray]:
+        """Straight-line motion of ``arm``'s TCP to the world pose (pos [3], rot [3, 3])."""
+        self.base_cmd = np.zeros(3)
+        pos = np.asarray(pos, dtype=np.float64)
+        base = self.base_pose()
+        start_pos, start_rot = self.ik.tcp(arm, base, self.q)
+        rel = start_rot.T @ rot
+        angle = np.arccos(np.clip((np.trace(rel) - 1) / 2, -1.0, 1.0))
+        dist = np.linalg.norm(pos - start_pos)
+        n = max(1, int(np.ceil(max(dist / speed, angle / 2.0) / DT)))
+        r0 = mink.SO3.from_matrix(start_rot)
+        delta = (r0.inverse() @ mink.SO3.from_matrix(rot)).log()
+        for i in range(1, n + 1):
+            s = i / n
+            p = start_pos + s * (pos - start_pos)
+            r = (r0 @ mink.SO3.exp(s * delta)).as_matrix()
+            q = self.ik.solve(arm, self.base_pose(), self.q, p, r, iterations=2)
+            self.q = self.q + np.clip(q - self.q, -MAX_JOINT_STEP, MAX_JOINT_STEP)
+            yield self._action()
+        for _ in range(max_settle):
+            if np.linalg.norm(self.tcp_world(arm) - pos) < settle_tol:
+                break
+            q = self.ik.solve(arm, self.base_pose(), self.q, pos, rot)
+            self.q = self.q + np.clip(q - self.q, -MAX_JOINT_STEP, MAX_JOINT_STEP)
+            yield self._action()
+
+    def arm_to(self, arm: str, q_arm, steps: int = 20) -> Iterator[np.ndarray]:
+        """Joint-space move of one arm's targets to ``q_arm`` [6] over ``steps`` steps."""
+        self.base_cmd = np.zeros(3)
+        sl = _arm_slice(arm)
+        start = self.q[sl].copy()
+        for i in range(1, steps + 1):
+            self.q[sl] = start + (np.asarray(q_arm) - start) * (i / steps)
+            yield self._action()
+
+    def home_arm(self, arm: str, steps: int = 20) -> Iterator[np.ndarray]:
+        """Joint-space move of one arm back to the home pose."""
+        yield from self.arm_to(arm, embodiment.ARM_HOME[_arm_slice(arm)], steps)
+
+    def crab(self, v_y: float, until, max_steps: int = 150) -> Iterator[np.ndarray]:
+        """Drive sideways (robot-frame v_y) with the arms held until ``until()`` is true."""
+        for _ in range(max_steps):
+            if until():
+                break
+            self.base_cmd = np.array([0.0, v_y, 0.0])
+            yield self._action()
+        self.base_cmd = np.zeros(3)
+
+    # ---- helpers ---------------------------------------------------------------------------
+    @staticmethod
+    def base_goal_for(target_xy, yaw: float, arm: str, reach_x: float = REACH_X) -> np.ndarray:
+        """Base pose (x, y, yaw) that puts ``target_xy`` at (reach_x, arm mount y) in the base
+        frame, i.e. straight in front of ``arm``."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        off = np.array([reach_x, ARM_MOUNT_Y[arm]])
+        return np.array(
+            [
+                target_xy[0] - (c * off[0] - s * off[1]),
+                target_xy[1] - (s * off[0] + c * off[1]),
+                yaw,
+            ]
+        )
+
+    def finger_dir(self, arm: str, axis_yaw: float, symmetric: int = 2) -> np.ndarray:
+        """Finger direction (world xy) among ``axis_yaw + k * 2pi / symmetric`` (the grasp's
+        ``symmetric``-fold rotational symmetry) closest to the current one, so that the wrist
+        roll turns the least."""
+        _, rot = self.ik.tcp(arm, self.base_pose(), self.q)
+        current = yaw_of_rotation(rot)
+        # A top-down site frame's y axis is its finger direction; prefer the closest option.
+        options = [axis_yaw + k * 2 * np.pi / symmetric for k in range(symmetric)]
+        best = min(options, key=lambda a: abs(wrap(a - current)))
+        return np.array([np.cos(best), np.sin(best)])
+
+    def pick_topdown(
+        self, arm: str, obj_pos, finger_yaw: float, grasp_z: float, symmetric: int = 2,
+        lift: float = 0.07,
+    ) -> Iterator[np.ndarray]:  # fmt: skip
+        """Open, go above the object, descend, close, lift ``lift`` m."""
+        rot = topdown_rotation(self.finger_dir(arm, finger_yaw, symmetric))
+        above = np.array([obj_pos[0], obj_pos[1], grasp_z + 0.07])
+        yield from self.grip_cmd(arm, False, steps=1)
+        yield from self.move_tcp(arm, above, rot)
+        yield from self.move_tcp(arm, [obj_pos[0], obj_pos[1], grasp_z], rot, speed=0.15)
+        yield from self.hold(3)
+        yield from self.grip_cmd(arm, True, steps=12)
+        yield from self.move_tcp(arm, [obj_pos[0], obj_pos[1], grasp_z + lift], rot, speed=0.15)
+
+    def place_topdown(
+        self, arm: str, xy, finger_yaw: float, release_z: float, symmetric: int = 2
+    ) -> Iterator[np.ndarray]:
+        """Carry the held object above ``xy``, lower to ``release_z``, open, rise."""
+        rot = topdown_rotation(self.finger_dir(arm, finger_yaw, symmetric))
+        yield from self.move_tcp(arm, [xy[0], xy[1], release_z + 0.07], rot)
+        yield from self.move_tcp(arm, [xy[0], xy[1], release_z], rot, speed=0.15)
+        yield from self.grip_cmd(arm, False, steps=10)
+        yield from self.move_tcp(arm, [xy[0], xy[1], release_z + 0.08], rot, speed=0.2)
+
+
+# Top-down grasp heights: the pads reach 2.5 cm past the TCP, so the TCP stays ~2.8 cm above the
+# table to keep the pad tips just clear of it.
+PAD_REACH = robot_mjcf.PAD_CENTER_Z + robot_mjcf.PAD_HALF[2] - robot_mjcf.TCP_OFFSET
+TABLE_CLEARANCE = 0.004
+
+
+class MovePenExpert(Expert):
+    """Turn to the pen's table, pick the pen from above, crab to the holder, drop it in."""
+
+    arm = "right"
+
+    def script(self):
+        arm = self.arm
+        pen = self.body_pos("pen")
+        table_yaw = _facing_yaw(pen[:2])
+        yield from self.drive(self.base_goal_for(pen[:2], table_yaw, arm))
+        pen = self.body_pos("pen")
+        top = pen[2] - move_pen.PEN_HALF[2]
+        grasp_z = top + PAD_REACH + TABLE_CLEARANCE
+        # Fingers close across the pen: along its local y axis.
+        yield from self.pick_topdown(arm, pen, self.body_yaw("pen") + np.pi / 2, grasp_z)
+        tray = self.body_pos("pen_holder")
+        yield from self.drive(self.base_goal_for(tray[:2], table_yaw, arm))
+        tray = self.body_pos("pen_holder")
+        release_z = tray[2] + move_pen.TRAY_FLOOR + 2 * move_pen.PEN_HALF[2] + PAD_REACH + 0.01
+        yield from self.place_topdown(arm, tray[:2], self.body_yaw("pen_holder"), release_z)
+        yield from self.home_arm(arm)
+        yield from self.hold(5)
+
+
+class MoveBlockExpert(Expert):
+    """For each block: turn to its table, pick it with the arm on that side, turn to the front
+    table, and set it down in the area (first block on the area's left half)."""
+
+    def script(self):
+        area = self.body_pos("target_area")
+        slots = [area[:2] + [0.0, 0.07], area[:2] - [0.0, 0.07]]
+        for block, slot in zip(move_block.BLOCKS, slots):
+            pos = self.body_pos(block)
+            yaw = _facing_yaw(pos[:2])
+            arm = "left" if yaw > 0 else "right"
+            yield from self.drive(self.base_goal_for(pos[:2], yaw, arm))
+            pos = self.body_pos(block)
+            grasp_z = pos[2] - move_block.BLOCK_HALF + PAD_REACH + TABLE_CLEARANCE
+            grasp_z = max(grasp_z, pos[2] + 0.005)
+            yield from self.pick_topdown(arm, pos, self.body_yaw(block), grasp_z, symmetric=4)
+            yield from self.drive(self.base_goal_for(slot, 0.0, arm))
+            release_z = grasp_z + 0.008
+            yield from self.place_topdown(arm, slot, 0.0, release_z, symmetric=4)
+            yield from self.home_arm(arm)
+
+
+class OpenCurtainExpert(Expert):
+    """Tuck the arms, face the window, grasp the left handle with the left gripper, crab left
+    until the panel is open, let go; then the same with the right handle and right gripper."""
+
+    reach_x = 0.62  # base-frame x of a handle while grasping it
+    tuck = (0.42, 0.75)  # base-frame (x, z) of a tucked TCP, clear of the panels
+
+    def script(self):
+        standoff = 0.1
+        rot0 = forward_rotation(0.0)
+        base0 = np.array([0.0, 0.0, 0.0])
+        tucked = {}
+        for arm in embodiment.ARMS:
+            target = [self.tuck[0], ARM_MOUNT_Y[arm], self.tuck[1]]
+            q = embodiment.ARM_HOME.astype(np.float64).copy()
+            for _ in range(6):
+                q = self.ik.solve(arm, base0, q, target, rot0)
+            tucked[arm] = q[_arm_slice(arm)]
+        for arm in embodiment.ARMS:
+            yield from self.arm_to(arm, tucked[arm], steps=12)
+        for side, (handle, sign) in enumerate(zip(open_curtain.HANDLES, (1.0, -1.0))):
+            arm = embodiment.ARMS[side]
+            joint = open_curtain.JOINTS[side]
+            h = self.body_pos(handle)
+            goal = self.base_goal_for(h[:2], 0.0, arm, reach_x=self.reach_x)
+            yield from self.drive(goal)
+            h = self.body_pos(handle)
+            yaw = self.base_pose()[2]
+            rot = forward_rotation(yaw)
+            yield from self.grip_cmd(arm, False, steps=1)
+            yield from self.move_tcp(arm, h - [standoff, 0, 0], rot)
+            yield from self.move_tcp(arm, h, rot, speed=0.15)
+            yield from self.grip_cmd(arm, True, steps=10)
+            target = sign * (open_curtain.PANEL_TRAVEL - 0.04)
+
+            def opened(joint=joint, target=target, sign=sign):
+                return sign * self.env.data.joint(joint).qpos[0] >= sign * target
+
+            yield from self.crab(sign * 0.25, opened)
+            yield from self.grip_cmd(arm, False, steps=8)
+            tcp = self.tcp_world(arm)
+            yield from self.move_tcp(arm, tcp - [standoff, 0, 0], rot, speed=0.2)
+            yield from self.arm_to(arm, tucked[arm], steps=12)
+
+
+class WipeTableExpert(Expert):
+    """Face the long table, pick the cloth, drag it over each stain in turn (the base drives
+    along the table while the arm holds the cloth on the top), carry it back and let go."""
+
+    arm = "right"
+
+    def script(self):
+        arm = self.arm
+        cloth = self.body_pos("cloth")
+        yaw = wipe_table.TABLE_YAW
+        grasp_goal = self.base_goal_for(cloth[:2], yaw, arm)
+        yield from self.drive(grasp_goal)
+        cloth = self.body_pos("cloth")
+        top = cloth[2] - wipe_table.CLOTH_HALF[2]
+        grasp_z = max(top + PAD_REACH + TABLE_CLEARANCE, cloth[2] + 0.004)
+        # Fingers close across the cloth's short side (its local y axis).
+        yield from self.pick_topdown(
+            arm, cloth, self.body_yaw("cloth") + np.pi / 2, grasp_z, lift=0.04
+        )
+        _, rot = self.ik.tcp(arm, self.base_pose(), self.q)
+        tcp = self.tcp_world(arm)
+        # Press the cloth back onto the table and keep that arm pose while the base drives.
+        yield from self.move_tcp(arm, [tcp[0], tcp[1], grasp_z + 0.002], rot, speed=0.1)
+        for stain in wipe_table.STAINS:
+            s = np.array(self.env.layout["mocap"][stain])
+            yield from self.drive(self.base_goal_for(s[:2], yaw, arm), v_max=0.35)
+            yield from self.hold(3)
+        tcp = self.tcp_world(arm)
+        yield from self.move_tcp(arm, [tcp[0], tcp[1], grasp_z + 0.04], rot, speed=0.15)
+        yield from self.drive(grasp_goal, v_max=0.45)
+        start = np.asarray(self.env.layout["aux"]["cloth_start"])
+        yield from self.place_topdown(arm, start[:2], self.body_yaw("cloth") + np.pi / 2,
+                                      grasp_z + 0.004)  # fmt: skip
+        yield from self.home_arm(arm)
+        yield from self.hold(3)
+
+
+def _arm_slice(arm: str) -> slice:
+    """The slice of one arm's 6 joints within the 12 arm dims."""
+    i = embodiment.ARMS.index(arm) * embodiment.JOINTS_PER_ARM
+    return slice(i, i + embodiment.JOINTS_PER_ARM)
+
+
+def _facing_yaw(xy) -> float:
+    """The arena yaw (0, +pi/2, -pi/2) whose table holds the point ``xy``."""
+    return float(np.round(np.arctan2(xy[1], xy[0]) / (np.pi / 2)) * (np.pi / 2))
+
+
+EXPERTS: dict[str, type[Expert]] = {
+    "move_pen": MovePenExpert,
+    "move_block": MoveBlockExpert,
+    "open_curtain": OpenCurtainExpert,
+    "wipe_table": WipeTableExpert,
+}
+
+
+def make_expert(env: MujocoEnv, ik: ArmIK | None = None) -> Expert:
+    """The scripted expert of the env's task."""
+    try:
+        cls = EXPERTS[env.task.name]
+    except KeyError:
+        raise KeyError(
+            f"no expert for task {env.task.name!r}; experts exist for: {', '.join(EXPERTS)}"
+        ) from None
+    return cls(env, ik)
+
+
+def run_episode(
+    env: MujocoEnv,
+    expert: Expert,
+    key,
+    *,
+    setting: str | None = None,
+    record: bool = False,
+    frame_hook=None,
+) -> dict:
+    """Reset ``env`` from ``key`` (in ``setting``, if given), roll the expert out until success
+    or ``max_steps``.
+
+    Returns {"success", "steps", "stages" [k] bool, "stage_frames" [k] int, "setting"} and,
+    with ``record``, per frame "states" [t, 17] and "actions" [t, 17] (t = steps + 1 frames:
+    the observation before each action, then the final observation, whose action is the
+    expert's next (hold) command), and "frames": ``frame_hook(env)`` of each frame (e.g. the
+    poses a renderer needs) when a hook is given.
+    """
+    obs = env.reset(key, setting)
+    expert.reset()
+    states, actions, frames = [], [], []
+
+    def keep(action):
+        states.append(obs["state"])
+        actions.append(action)
+        if frame_hook is not None:
+            frames.append(frame_hook(env))
+
+    while not env.done:
+        action = expert.act()
+        if record:
+            keep(action)
+        obs = env.step(action)
+        if expert.finished and not env.success:
+            break
+    if record:
+        keep(expert.act())
+    out = {
+        "success": env.success,
+        "steps": env.t,
+        "stages": env.stages.copy(),
+        "stage_frames": env.stage_frames.copy(),
+        "setting": env.setting,
+    }
+    if record:
+        out.update(
+            states=np.asarray(states, np.float32),
+            actions=np.asarray(actions, np.float32),
+            frames=frames,
+        )
+    return out

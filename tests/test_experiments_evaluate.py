@@ -1,0 +1,59 @@
+"""`experiments.evaluate` on a tiny checkpoint: well-formed table, JSON, plot and video."""
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import serving_support as support  # noqa: E402
+
+from experiments import evaluate  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    tok = support.make_tokenizer(root)
+    cfg = support.train_config(tokenizer=tok)
+    run = support.write_checkpoint(root / "run", cfg, support.random_params(cfg.model),
+                                   support.norm_stats())
+    return run
+
+
+@pytest.mark.timeout(400)
+def test_evaluate_two_trials_writes_table_json_plot_and_video(tiny_run, tmp_path, capsys):
+    out = tmp_path / "eval"
+    rc = evaluate.main([
+        "--checkpoint", str(tiny_run), "--task", "move_pen", "--setting", "left",
+        "--trials", "2", "--envs", "2", "--max-steps", "12", "--steps-per-chunk", "6",
+        "--video-envs", "2", "--out", str(out),
+    ])
+    assert rc == 0
+    results = json.loads((out / "results.json").read_text())
+    assert len(results) == 1
+    r = results[0]
+    o = r["overall"]
+    assert o["num_trials"] == 2 and 0.0 <= o["scr"] <= 1.0 and 0.0 <= o["sr"] <= 1.0
+    assert o["sr_ci"][0] <= o["sr"] <= o["sr_ci"][1]
+    assert o["stage_names"] == list(evaluate.get_task("move_pen").stages)
+    assert len(o["stage_rate"]) == len(o["stage_names"]) == len(o["cumulative"])
+    # The episode is 12 control steps: two chunks of 6.
+    assert r["timing"]["env_steps"] == 2 * 12
+    assert set(r["settings"]) == {"left"}
+    for name in ("stages_move_pen.png", "rollouts_move_pen.mp4", "results.md"):
+        assert (out / name).stat().st_size > 0, name
+    table = capsys.readouterr().out
+    assert "| panovla |" in table and "SCR" in table
+
+
+def test_evaluate_rejects_unknown_setting_and_missing_checkpoint(tiny_run, tmp_path, capsys):
+    assert evaluate.main(["--checkpoint", str(tmp_path / "nope"), "--task", "move_pen"]) == 2
+    assert "no checkpoint directory" in capsys.readouterr().err
+    assert evaluate.main(["--checkpoint", str(tiny_run), "--task", "move_pen", "--setting",
+                          "behind", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "behind" in err and "front" in err
+    assert not Path(tmp_path / "o" / "results.json").exists()

@@ -1,0 +1,129 @@
+"""Scripted experts solve every spatial setting of every task in plain MuJoCo, stages turn true
+in order, and the jax.numpy predicates replay the same stage sequence."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sim.env import MujocoEnv
+from sim.experts import ArmIK, make_expert, run_episode
+from sim.tasks import TASKS, get_task
+
+# Episodes per (task, setting): randomised layouts from fresh keys. 90% of 8 allows no failure
+# either, but keeps every setting covered within the suite's time budget.
+N_PER_SETTING = 8
+CASES = [(name, s) for name in TASKS for s in get_task(name).settings]
+
+
+@functools.cache
+def _ik():
+    return ArmIK()
+
+
+@functools.cache
+def _env_and_expert(task: str):
+    env = MujocoEnv(task)
+    return env, make_expert(env, _ik())
+
+
+@pytest.mark.parametrize("task,setting", CASES)
+def test_expert_succeeds_and_stages_complete_in_order(task, setting):
+    env, expert = _env_and_expert(task)
+    base = jax.random.key(1000 + CASES.index((task, setting)))
+    successes = 0
+    for i in range(N_PER_SETTING):
+        out = run_episode(env, expert, jax.random.fold_in(base, i), setting=setting)
+        assert out["setting"] == setting
+        frames = out["stage_frames"]
+        done = frames >= 0
+        # Latched, in-order stages: the completed ones form a prefix, at non-decreasing frames.
+        assert np.all(done[:-1] >= done[1:]), frames
+        assert np.all(np.diff(frames[done]) >= 0), frames
+        if out["success"]:
+            successes += 1
+            assert np.all(done) and frames[-1] == out["steps"]
+    assert successes >= 0.9 * N_PER_SETTING, f"{task}/{setting}: {successes}/{N_PER_SETTING}"
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_jnp_predicates_replay_the_episode(task):
+    """The same predicate code, run as jitted jax.numpy over the recorded views, gives the stage
+    flags the numpy MujocoEnv computed at every frame."""
+    env, expert = _env_and_expert(task)
+    t = env.task
+
+    def hook(e):
+        # Copies: the view's arrays are views into MjData, which the next step overwrites.
+        return {"view": jax.tree.map(np.array, e.view()), "stages": e.stages.copy()}
+
+    out = run_episode(env, expert, jax.random.key(5), record=True, frame_hook=hook)
+    assert out["success"]
+    views = jax.tree.map(
+        lambda *x: jnp.asarray(np.stack(x), jnp.float32), *[f["view"] for f in out["frames"]]
+    )
+    layout = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), env.layout)
+
+    @jax.jit
+    def replay(views):
+        def body(carry, view):
+            stages, memory = carry
+            memory = t.update_memory(memory, view, layout, jnp)
+            stages = t.stage_flags(stages, view, memory, layout, jnp)
+            return (stages, memory), stages
+
+        init = (jnp.zeros(len(t.stages), bool), t.init_memory(layout, jnp))
+        return jax.lax.scan(body, init, views)[1]
+
+    flags = np.asarray(replay(views))  # [frames, stages]
+    expected = np.stack([f["stages"] for f in out["frames"]])
+    np.testing.assert_array_equal(flags, expected)
+    assert flags[-1].all() and not flags[0].any()
+
+
+def test_collect_writes_annotated_episodes(tmp_path, capsys):
+    from data_pipeline.manifest import MANIFEST_NAME
+    from data_pipeline.reader import Dataset
+    from experiments import collect
+    from panovla_jax import embodiment
+    from sim import scene
+
+    args = ["--task", "move_pen", "--setting", "left", "--image-size", "16", "--pano-height", "8"]
+    out = tmp_path / "demos"
+    assert collect.main(args + ["--episodes", "1", "--out", str(out)]) == 0
+    assert "left: 1/1 succeeded" in capsys.readouterr().out
+    ds = Dataset(out)
+    assert ds.num_episodes == 1
+    ep = ds.episode(0)
+    t = ep.num_frames
+    task = get_task("move_pen")
+    assert (ep.task, ep.spatial_setting, ep.instruction) == (
+        "move_pen", "left", task.instruction("left"),
+    )  # fmt: skip
+    assert ep.stages == task.stages
+    frames = np.asarray(ep.stage_frames)
+    assert np.all(np.diff(frames) >= 0) and frames[0] > 0 and frames[-1] == t - 1
+    assert set(ep.images) == set(embodiment.LOCAL_CAMERAS)
+    assert ep.images["front"].shape == (t, 16, 16, 3) and ep.pano.shape == (t, 8, 16, 3)
+    depth, seg = ep.extras["pano_depth"], ep.extras["pano_seg"]
+    assert depth.shape == (t, 8, 16) and depth.dtype == np.float32
+    assert seg.shape == (t, 8, 16) and seg.dtype == np.uint8
+    seen = set(np.unique(seg).tolist())
+    assert {scene.SEG_ID[c] for c in ("floor", "wall", "table", "robot")} <= seen
+    assert np.all(depth[seg > 0] > 0)
+    np.testing.assert_array_equal(ep.state[0, embodiment.STATE.base], 0.0)
+    assert set(np.unique(ep.action[:, embodiment.ACTION.gripper]).tolist()) == {0.0, 1.0}
+
+    # An attempt cut short fails: it goes to the failures dataset, with unfinished stages at -1.
+    failed = tmp_path / "failed"
+    short = ["--episodes", "1", "--max-steps", "20", "--out", str(tmp_path / "none")]
+    assert collect.main(args + short + ["--failures-out", str(failed)]) == 0
+    assert "left: 0/1 succeeded" in capsys.readouterr().out
+    ep = Dataset(failed).episode(0)
+    assert ep.num_frames == 21 and ep.stage_frames[-1] == -1
+    assert not (tmp_path / "none" / MANIFEST_NAME).exists()
+
+    with pytest.raises(SystemExit):
+        collect.main(["--task", "fold_laundry", "--episodes", "1", "--out", str(out)])
