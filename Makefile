@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint setup clean test-lerobot
+.PHONY: demo test lint setup clean test-lerobot openpi-client-venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -17,7 +17,7 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m experiments.demo
 
-test: $(STAMP)
+test: $(STAMP) openpi-client-venv
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
@@ -41,3 +41,16 @@ $(LEROBOT_STAMP): pyproject.toml
 # Offline: the test reads only local files; pyav decodes (torchcodec needs system FFmpeg libs).
 test-lerobot: $(LEROBOT_STAMP)
 	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -q tests/test_data_lerobot_compat.py
+
+# --- openpi-client-venv (serving tests): the public openpi client in its own venv, because it pins
+# numpy < 2; tests/test_serving_server.py runs it as a separate process, as a robot would.
+# openpi-client 0.1.2 imports typing_extensions without declaring it.
+OPENPI_VENV := .venv-openpi
+OPENPI_STAMP := $(OPENPI_VENV)/.installed
+
+$(OPENPI_STAMP):
+	test -x $(OPENPI_VENV)/bin/python || $(PY) -m venv $(OPENPI_VENV)
+	$(OPENPI_VENV)/bin/python -m pip install -q openpi-client==0.1.2 typing_extensions
+	touch $(OPENPI_STAMP)
+
+openpi-client-venv: $(OPENPI_STAMP)

@@ -1,0 +1,460 @@
+"""A policy: raw robot observations in, absolute 17-D action chunks out.
+
+The raw observation is one robot frame, in the schema the policy server speaks (see
+``panovla_jax.serving``):
+
+  "images"  {camera: uint8 [h, w, 3]}, one image for each of ``embodiment.LOCAL_CAMERAS``, any size
+  "pano"    uint8 [P, 2P, 3], the equirectangular panorama, any P
+  "state"   float [17], the raw proprioceptive state (``embodiment.STATE``), not normalised
+  "prompt"  str, the task instruction
+
+:meth:`Policy.infer` checks it (errors name the key, shape, dtype or NaN at fault, before
+anything runs), applies the injected input transform, samples an action chunk with the KV-cached
+flow sampler (one jitted function, compiled once per batch size), applies the injected output
+transform and returns ``{"actions": float32 [H, 17] absolute (embodiment.ACTION),
+"policy_timing": {stage: milliseconds}}``.
+
+The transforms are injected because ``panovla_jax`` never imports ``data_pipeline``
+(``experiments/serve.py`` wires in ``data_pipeline.transforms``):
+
+  input_transform(raw) -> one model sample without batch axis, the :class:`Observation` fields:
+      images {cam: f32 [v, w, 3]}, image_masks {cam: bool []}, pano f32 [P', 2P', 3],
+      pano_mask bool [], state f32 [A], tokenized_prompt int32 [L], tokenized_prompt_mask bool [L]
+  output_transform(actions f32 [b, H, A], state f32 [b, 17] raw) -> f32 [b, H, 17] absolute
+
+Sampling noise comes from one fixed key (``seed``), so a request's chunk is a function of its
+observation alone: the same observation gives the same chunk in-process and over a socket, in
+any order and under any concurrency. In :meth:`Policy.infer_batch` the noise of element i is
+row i of one [b, H, A] draw from that key (row 0 is what :meth:`Policy.infer` uses).
+
+Shapes: b batch, H action horizon, A padded model action dim (32), L prompt tokens.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import time
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import traverse_util
+
+from panovla_jax import embodiment
+from panovla_jax.models.observation import Observation
+from panovla_jax.models.panovla import ModelConfig, PanoVLAModel
+
+# raw observation -> one model sample (the Observation fields, no batch axis)
+InputTransform = Callable[[dict], Mapping]
+# (actions [b, H, A], raw state [b, 17]) -> absolute actions [b, H, 17]
+OutputTransform = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+OBSERVATION_KEYS = ("images", "pano", "state", "prompt")
+# Larger images are refused: nothing a robot camera sends, and a guard against memory blow-ups.
+MAX_IMAGE_SIDE = 8192
+
+
+class ObservationError(ValueError):
+    """A raw observation the policy cannot use; the message names the key and the problem."""
+
+
+class PolicyError(RuntimeError):
+    """The policy itself failed (a transform that does not fit the model, non-finite actions)."""
+
+
+# ---------------------------------------------------------------------------- validation
+
+
+def _describe(x) -> str:
+    if isinstance(x, np.ndarray):
+        return f"{x.dtype} array of shape {x.shape}"
+    return type(x).__name__
+
+
+def _check_image(name: str, img, *, erp: bool) -> np.ndarray:
+    want = "[P, 2P, 3]" if erp else "[h, w, 3]"
+    if not isinstance(img, np.ndarray):
+        raise ObservationError(f"{name} must be a uint8 array {want}, got {_describe(img)}")
+    if img.dtype != np.uint8:
+        raise ObservationError(f"{name} must have dtype uint8, got {img.dtype} (shape {img.shape})")
+    if img.ndim != 3 or img.shape[2] != 3 or min(img.shape[:2]) < 1:
+        raise ObservationError(f"{name} must have shape {want}, got {img.shape}")
+    if max(img.shape[:2]) > MAX_IMAGE_SIDE:
+        raise ObservationError(
+            f"{name} is {img.shape[0]} x {img.shape[1]} px, larger than {MAX_IMAGE_SIDE} px"
+        )
+    if erp and img.shape[1] != 2 * img.shape[0]:
+        raise ObservationError(
+            f"{name} must be an equirectangular image {want} (width = 2 x height), got "
+            f"shape {img.shape}"
+        )
+    return img
+
+
+def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS) -> dict:
+    """Check a raw observation; returns a normalised copy (state as float32 [17]).
+
+    Raises :class:`ObservationError` naming the first problem: a missing or unknown key or
+    camera, a non-array, a wrong dtype or shape, a non-finite state value, a non-str prompt.
+    """
+    if not isinstance(obs, Mapping):
+        raise ObservationError(
+            f"observation must be a map of {', '.join(OBSERVATION_KEYS)}, got {_describe(obs)}"
+        )
+    missing = [k for k in OBSERVATION_KEYS if k not in obs]
+    if missing:
+        raise ObservationError(
+            f"observation is missing {', '.join(repr(k) for k in missing)} "
+            f"(needs {', '.join(OBSERVATION_KEYS)})"
+        )
+    unknown = [k for k in obs if k not in OBSERVATION_KEYS]
+    if unknown:
+        raise ObservationError(
+            f"observation has unknown key(s) {', '.join(repr(k) for k in unknown)} "
+            f"(expected {', '.join(OBSERVATION_KEYS)})"
+        )
+
+    images = obs["images"]
+    if not isinstance(images, Mapping):
+        raise ObservationError(
+            f"'images' must be a map camera -> uint8 [h, w, 3], got {_describe(images)}"
+        )
+    absent = [c for c in cameras if c not in images]
+    if absent:
+        raise ObservationError(
+            f"'images' is missing camera(s) {', '.join(repr(c) for c in absent)} "
+            f"(needs {', '.join(cameras)})"
+        )
+    extra = [c for c in images if c not in cameras]
+    if extra:
+        raise ObservationError(
+            f"'images' has unknown camera(s) {', '.join(repr(c) for c in extra)} "
+            f"(cameras: {', '.join(cameras)})"
+        )
+    checked_images = {c: _check_image(f"images[{c!r}]", images[c], erp=False) for c in cameras}
+    pano = _check_image("'pano'", obs["pano"], erp=True)
+
+    state = obs["state"]
+    if isinstance(state, list | tuple):
+        try:
+            state = np.asarray(state, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ObservationError("'state' must be a list of numbers") from None
+    if not isinstance(state, np.ndarray) or state.dtype.kind != "f":
+        detail = f"dtype {state.dtype}" if isinstance(state, np.ndarray) else _describe(state)
+        raise ObservationError(
+            f"'state' must be a float array of {embodiment.STATE_DIM} values "
+            f"(embodiment.STATE), got {detail}"
+        )
+    if state.shape != (embodiment.STATE_DIM,):
+        raise ObservationError(
+            f"'state' must have shape ({embodiment.STATE_DIM},), got {state.shape}"
+        )
+    bad = np.flatnonzero(~np.isfinite(state))
+    if bad.size:
+        where = ", ".join(f"{embodiment.STATE.names[i]} ({state[i]})" for i in bad)
+        raise ObservationError(f"'state' has non-finite values at {where}")
+
+    prompt = obs["prompt"]
+    if not isinstance(prompt, str) or not prompt.strip():
+        raise ObservationError(f"'prompt' must be a non-empty str, got {_describe(prompt)}")
+    return {
+        "images": checked_images,
+        "pano": pano,
+        "state": state.astype(np.float32),
+        "prompt": prompt,
+    }
+
+
+# ------------------------------------------------------------------------------ sampler
+
+
+@functools.cache
+def _sampler(model: PanoVLAModel, num_steps: int):
+    """The jitted sampler of a model; shared by every policy of an equal model (one compile)."""
+    return jax.jit(
+        lambda params, rng, obs: model.sample_actions(params, rng, obs, num_steps=num_steps)
+    )
+
+
+def _expected_sample(config: ModelConfig) -> dict:
+    """Shapes and dtypes of one model sample (no batch axis), from the model's own fake input."""
+    fake = jax.eval_shape(lambda: config.fake_observation(1))
+    fields = {f.name: getattr(fake, f.name) for f in dataclasses.fields(Observation)}
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), fields)
+
+
+def _check_sample(sample, expected: dict) -> dict:
+    """The input transform's output as numpy, checked against what the model takes."""
+    if not isinstance(sample, Mapping):
+        raise PolicyError(f"input_transform must return a map, returned {_describe(sample)}")
+    flat_expected = traverse_util.flatten_dict(expected, sep="/")
+    try:
+        flat = traverse_util.flatten_dict(dict(sample), sep="/")
+    except (TypeError, AttributeError):
+        raise PolicyError("input_transform returned an unexpected structure") from None
+    missing = sorted(set(flat_expected) - set(flat))
+    if missing:
+        raise PolicyError(f"input_transform output lacks {', '.join(missing)}")
+    out = {}
+    for key, spec in flat_expected.items():
+        x = np.asarray(flat[key])
+        if x.shape != spec.shape or not np.can_cast(x.dtype, spec.dtype, "same_kind"):
+            raise PolicyError(
+                f"input_transform produced {key} as {x.dtype} {x.shape}; the model takes "
+                f"{spec.dtype} {spec.shape} (do the transforms match the checkpoint's config?)"
+            )
+        out[key] = x.astype(spec.dtype, copy=False)
+    return traverse_util.unflatten_dict(out, sep="/")
+
+
+def _ms(seconds: float) -> float:
+    return seconds * 1000.0
+
+
+# ------------------------------------------------------------------------------- policy
+
+
+class Policy:
+    """Raw observations → absolute action chunks with one model and its transforms.
+
+    Thread-safe: a call keeps no state between requests (the server runs calls on worker
+    threads). Params are placed on the default device once.
+    """
+
+    def __init__(
+        self,
+        model: PanoVLAModel,
+        params: dict,
+        *,
+        input_transform: InputTransform,
+        output_transform: OutputTransform,
+        num_steps: int = 10,
+        seed: int = 0,
+        metadata: Mapping | None = None,
+    ):
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        self.model = model
+        self.config = model.config
+        self.num_steps = int(num_steps)
+        self.seed = int(seed)
+        self._params = jax.device_put(params)
+        self._input_transform = input_transform
+        self._output_transform = output_transform
+        self._rng = jax.random.key(self.seed)
+        self._sample = _sampler(model, self.num_steps)
+        self._expected = _expected_sample(model.config)
+        cfg = model.config
+        self.metadata = {
+            "method": cfg.method,
+            "action_horizon": cfg.action_horizon,
+            "action_dim": embodiment.ACTION_DIM,
+            "action_names": list(embodiment.ACTION.names),
+            "state_dim": embodiment.STATE_DIM,
+            "state_names": list(embodiment.STATE.names),
+            "cameras": list(embodiment.LOCAL_CAMERAS),
+            "image_size": list(cfg.image_size),
+            "pano_size": list(cfg.pano_size),
+            "control_hz": embodiment.CONTROL_HZ,
+            "num_steps": self.num_steps,
+            "seed": self.seed,
+            "observation_keys": list(OBSERVATION_KEYS),
+        }
+        if metadata:
+            self.metadata.update(metadata)
+
+    # -- checks -------------------------------------------------------------------------
+    def validate(self, obs) -> dict:
+        """The normalised observation, or :class:`ObservationError` naming the problem."""
+        return validate_observation(obs)
+
+    def example_observation(self) -> dict:
+        """A valid raw observation at the model's own image sizes (warm-up, smoke tests)."""
+        v, w = self.config.image_size
+        p, q = self.config.pano_size
+        return {
+            "images": {c: np.zeros((v, w, 3), np.uint8) for c in embodiment.LOCAL_CAMERAS},
+            "pano": np.zeros((p, q, 3), np.uint8),
+            "state": np.zeros(embodiment.STATE_DIM, np.float32),
+            "prompt": "warm up",
+        }
+
+    # -- inference ----------------------------------------------------------------------
+    def infer(self, obs) -> dict:
+        """One raw observation → {"actions": f32 [H, 17] absolute, "policy_timing": {...}}."""
+        out = self.infer_batch([obs])
+        return {"actions": out["actions"][0], "policy_timing": out["policy_timing"]}
+
+    def infer_batch(self, observations: Sequence) -> dict:
+        """b raw observations → {"actions": f32 [b, H, 17] absolute, "policy_timing": {...}}.
+
+        Every observation is checked before anything runs; an error names its index (for
+        b > 1). One compile per distinct b (see :meth:`warmup`).
+        """
+        t0 = time.perf_counter()
+        batch, states = self.prepare_batch(observations)
+        t1 = time.perf_counter()
+        actions = np.asarray(jax.device_get(self.sample(batch)), np.float32)  # [b, H, A]
+        t2 = time.perf_counter()
+        absolute = self.finish(actions, states)
+        t3 = time.perf_counter()
+        timing = {
+            "infer_ms": _ms(t3 - t0),
+            "input_ms": _ms(t1 - t0),
+            "sample_ms": _ms(t2 - t1),
+            "output_ms": _ms(t3 - t2),
+        }
+        return {"actions": absolute, "policy_timing": timing}
+
+    def prepare_batch(self, observations: Sequence) -> tuple[Observation, np.ndarray]:
+        """Check and transform b raw observations: (model Observation [b, ...], raw states
+        [b, 17]). Raises ObservationError before any transform runs."""
+        if isinstance(observations, Mapping) or not isinstance(observations, Sequence):
+            raise ObservationError("infer_batch takes a list of observations")
+        if not observations:
+            raise ObservationError("infer_batch got no observations")
+        checked = []
+        for i, obs in enumerate(observations):
+            try:
+                checked.append(self.validate(obs))
+            except ObservationError as e:
+                if len(observations) == 1:
+                    raise
+                raise ObservationError(f"observation {i}: {e}") from None
+        samples = [_check_sample(self._input_transform(obs), self._expected) for obs in checked]
+        batch = jax.tree.map(lambda *xs: np.stack(xs), *samples)
+        states = np.stack([obs["state"] for obs in checked])  # [b, 17]
+        return Observation.from_dict(batch), states
+
+    def sample(self, observation: Observation) -> jax.Array:
+        """The model's chunk [b, H, A] (normalised, padded) from the KV-cached sampler.
+
+        Asynchronous like any JAX call: block on the result to time it.
+        """
+        return self._sample(self._params, self._rng, observation)
+
+    def finish(self, actions: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """Model chunks [b, H, A] → absolute actions f32 [b, H, 17], checked finite."""
+        absolute = np.asarray(self._output_transform(actions, states), np.float32)
+        expected = (states.shape[0], self.config.action_horizon, embodiment.ACTION_DIM)
+        if absolute.shape != expected:
+            raise PolicyError(f"output_transform returned shape {absolute.shape}, not {expected}")
+        if not np.all(np.isfinite(absolute)):
+            raise PolicyError("the model produced non-finite actions; nothing is sent to the robot")
+        return absolute
+
+    def warmup(self, batch_sizes: Sequence[int] = (1,)) -> dict[int, float]:
+        """Compile the sampler for each batch size by running the whole path once.
+
+        Returns {batch size: seconds}. Later calls with these sizes do not compile again.
+        """
+        took = {}
+        for b in batch_sizes:
+            t0 = time.perf_counter()
+            self.infer_batch([self.example_observation()] * int(b))
+            took[int(b)] = time.perf_counter() - t0
+        return took
+
+    @property
+    def num_compilations(self) -> int:
+        """Distinct input signatures the shared sampler has been compiled for."""
+        return self._sample._cache_size()
+
+
+# ------------------------------------------------------------------------- checkpoints
+
+
+def checkpoint_steps_dir(directory: str | os.PathLike) -> Path:
+    """A run directory's ``checkpoints`` folder, or ``directory`` itself when it holds steps."""
+    directory = Path(directory)
+    if not directory.exists():
+        raise FileNotFoundError(f"checkpoint directory {directory} does not exist")
+    return directory / "checkpoints" if (directory / "checkpoints").is_dir() else directory
+
+
+def model_config_from_meta(meta: Mapping, *, where: str = "checkpoint") -> ModelConfig:
+    """The ModelConfig of a checkpoint's meta ("config" holds the TrainConfig as a dict)."""
+    try:
+        raw = dict(meta["config"]["model"])
+    except (KeyError, TypeError):
+        raise ValueError(f"{where}: meta has no config.model") from None
+    hints = typing.get_type_hints(ModelConfig)
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(raw) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown model config field(s) {', '.join(unknown)}")
+    for key, value in raw.items():
+        if typing.get_origin(hints[key]) is tuple and isinstance(value, list):
+            raw[key] = tuple(value)
+    try:
+        return ModelConfig(**raw)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: bad model config: {e}") from None
+
+
+def check_params(params: dict, model: PanoVLAModel, *, where: str = "checkpoint") -> None:
+    """ValueError naming the first path where ``params`` does not fit the model's tree."""
+    want = traverse_util.flatten_dict(model.param_shapes(), sep="/")
+    have = traverse_util.flatten_dict(params, sep="/")
+    missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (first {missing[0]})")
+        if extra:
+            parts.append(f"{len(extra)} unexpected (first {extra[0]})")
+        raise ValueError(f"{where}: params do not fit the model: {'; '.join(parts)}")
+    for key in sorted(want):
+        if tuple(have[key].shape) != tuple(want[key].shape):
+            raise ValueError(
+                f"{where}: {key} has shape {tuple(have[key].shape)}, the model needs "
+                f"{tuple(want[key].shape)}"
+            )
+
+
+# (meta, model config) -> (input_transform, output_transform)
+MakeTransforms = Callable[[dict, ModelConfig], tuple[InputTransform, OutputTransform]]
+
+
+def load_policy(
+    checkpoint_dir: str | os.PathLike,
+    make_transforms: MakeTransforms,
+    *,
+    step: int | None = None,
+    num_steps: int = 10,
+    seed: int = 0,
+) -> Policy:
+    """A policy from a training (or imported) checkpoint.
+
+    checkpoint_dir: a run directory (holding ``checkpoints/<step>``) or its ``checkpoints``
+    folder; step None takes the newest. ``make_transforms(meta, model_config)`` builds the
+    transforms from the checkpoint's meta (its "config", "norm_stats", "step").
+    """
+    from panovla_jax.training import checkpoint
+
+    directory = checkpoint_steps_dir(checkpoint_dir)
+    if step is not None and not (directory / str(step) / "meta").exists():
+        steps = sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit())
+        raise FileNotFoundError(
+            f"no step {step} under {directory} (steps: {', '.join(map(str, steps)) or 'none'})"
+        )
+    params, meta = checkpoint.load_for_inference(directory, step)
+    where = f"{directory} step {meta.get('step')}"
+    config = model_config_from_meta(meta, where=where)
+    model = PanoVLAModel(config)
+    check_params(params, model, where=where)
+    input_transform, output_transform = make_transforms(meta, config)
+    return Policy(
+        model,
+        params,
+        input_transform=input_transform,
+        output_transform=output_transform,
+        num_steps=num_steps,
+        seed=seed,
+        metadata={"checkpoint": str(directory), "step": int(meta.get("step", -1))},
+    )

@@ -1,0 +1,189 @@
+"""The policy: raw observations are checked before anything runs, with errors that name the
+problem; chunks are absolute 17-D, deterministic per observation, computed by one compiled
+sampler per batch size; a policy loaded from a checkpoint answers like the one it was saved
+from; transforms or params that do not fit the model are refused."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.serve import build_transforms, load_served_policy
+from panovla_jax import embodiment
+from panovla_jax.models.panovla import PanoVLAModel
+from panovla_jax.policy import ObservationError, Policy, PolicyError, load_policy
+
+sys.path.insert(0, str(Path(__file__).parent))
+import serving_support as support  # noqa: E402
+
+H = support.MODEL.action_horizon
+
+
+class Recorder:
+    """Wraps a transform and keeps its calls."""
+
+    def __init__(self, fn):
+        self.fn, self.calls = fn, []
+
+    def __call__(self, *args):
+        self.calls.append(args)
+        return self.fn(*args)
+
+
+@pytest.fixture(scope="module")
+def tokenizer(tmp_path_factory):
+    return support.make_tokenizer(tmp_path_factory.mktemp("tok"))
+
+
+@pytest.fixture(scope="module")
+def transforms(tokenizer):
+    return build_transforms(support.norm_stats(), support.MODEL, tokenizer)
+
+
+def _policy(transforms, *, params=None, seed=0):
+    input_t, output_t = transforms
+    return Policy(
+        PanoVLAModel(support.MODEL),
+        support.random_params(support.MODEL) if params is None else params,
+        input_transform=Recorder(input_t),
+        output_transform=Recorder(output_t),
+        seed=seed,
+    )
+
+
+@pytest.fixture(scope="module")
+def policy(transforms):
+    pol = _policy(transforms)
+    pol.warmup(batch_sizes=(1, 2))
+    return pol
+
+
+def _bad(obs_edit):
+    obs = support.raw_observation(0)
+    obs["images"] = dict(obs["images"])
+    obs_edit(obs)
+    return obs
+
+
+def _nan_state(obs):
+    obs["state"] = obs["state"].copy()
+    obs["state"][embodiment.STATE.index("right_joint3")] = np.inf
+
+
+BAD = [
+    ("missing key", lambda o: o.pop("prompt"), ["missing", "'prompt'"]),
+    ("unknown key", lambda o: o.update(actions=np.zeros(3)), ["unknown", "'actions'"]),
+    ("missing camera", lambda o: o["images"].pop("front"), ["'front'", "missing"]),
+    ("unknown camera", lambda o: o["images"].update(rear=o["images"]["front"]), ["'rear'"]),
+    ("image dtype", lambda o: o["images"].update(front=o["images"]["front"] / 255),
+     ["images['front']", "uint8", "float64"]),
+    ("image shape", lambda o: o["images"].update(left_wrist=o["images"]["left_wrist"][..., 0]),
+     ["images['left_wrist']", "[h, w, 3]"]),
+    ("image not array", lambda o: o["images"].update(front=[[1, 2, 3]]),
+     ["images['front']", "list"]),
+    ("pano aspect", lambda o: o.update(pano=np.zeros((20, 30, 3), np.uint8)),
+     ["'pano'", "(20, 30, 3)"]),
+    ("state length", lambda o: o.update(state=np.zeros(18, np.float32)), ["'state'", "(18,)"]),
+    ("state ints", lambda o: o.update(state=np.zeros(17, np.int64)), ["'state'", "int64"]),
+    ("state inf", _nan_state, ["non-finite", "right_joint3", "inf"]),
+    ("empty prompt", lambda o: o.update(prompt="  "), ["'prompt'", "non-empty"]),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name, edit, expected", BAD, ids=[b[0] for b in BAD])
+def test_bad_observations_are_refused_before_anything_runs(transforms, name, edit, expected):
+    pol = _policy(transforms)
+    with pytest.raises(ObservationError) as err:
+        pol.infer(_bad(edit))
+    for part in expected:
+        assert part in str(err.value), (name, str(err.value))
+    assert pol._input_transform.calls == [] and pol._output_transform.calls == []
+
+
+def test_a_bad_member_of_a_batch_is_named_by_index(transforms):
+    pol = _policy(transforms)
+    good = support.raw_observation(0)
+    with pytest.raises(ObservationError, match=r"^observation 1: .*'state'"):
+        pol.infer_batch([good, _bad(lambda o: o.pop("state")), good])
+    assert pol._input_transform.calls == []
+
+
+def test_chunks_are_absolute_deterministic_and_compiled_once(policy):
+    obs = support.raw_observation(0)
+    compiled = policy.num_compilations
+    first = policy.infer(obs)
+    actions = first["actions"]
+    assert actions.dtype == np.float32 and actions.shape == (H, embodiment.ACTION_DIM)
+    assert set(first["policy_timing"]) == {"infer_ms", "input_ms", "sample_ms", "output_ms"}
+
+    # The output transform got the model's padded chunk and the RAW state; its result is sent.
+    model_actions, state = policy._output_transform.calls[-1]
+    assert model_actions.shape == (1, H, support.MODEL.action_dim)
+    np.testing.assert_array_equal(state[0], obs["state"])
+    np.testing.assert_array_equal(policy._output_transform.fn(model_actions, state)[0], actions)
+
+    # Same observation, same chunk: the noise is fixed per request, not advanced per call.
+    other = policy.infer(support.raw_observation(1))["actions"]
+    np.testing.assert_array_equal(policy.infer(obs)["actions"], actions)
+    assert not np.allclose(other, actions)
+    # Any raw image size maps onto the model's: no new compilation.
+    policy.infer(support.raw_observation(2, image_hw=(90, 120), pano_h=40))
+    assert policy.num_compilations == compiled
+
+    batch = policy.infer_batch([obs, support.raw_observation(1)])["actions"]
+    assert batch.shape == (2, H, embodiment.ACTION_DIM)
+    np.testing.assert_allclose(batch[0], actions, rtol=1e-4, atol=1e-4)
+    assert policy.num_compilations == compiled
+
+
+def test_the_seed_picks_the_noise(policy, transforms):
+    obs = support.raw_observation(0)
+    reseeded = _policy(transforms, seed=1)
+    assert not np.allclose(reseeded.infer(obs)["actions"], policy.infer(obs)["actions"])
+
+
+def test_non_finite_model_output_is_never_returned(transforms):
+    params = support.random_params(support.MODEL)
+    broken = dict(params)
+    broken["action_out_proj"] = {
+        "kernel": np.full_like(params["action_out_proj"]["kernel"], np.nan),
+        "bias": params["action_out_proj"]["bias"],
+    }
+    with pytest.raises(PolicyError, match="non-finite"):
+        _policy(transforms, params=broken).infer(support.raw_observation(0))
+
+
+def test_transforms_that_do_not_fit_the_model_are_refused(tokenizer):
+    wrong = dataclasses.replace(support.MODEL, image_size=(32, 32))
+    input_t, output_t = build_transforms(support.norm_stats(), wrong, tokenizer)
+    pol = Policy(PanoVLAModel(support.MODEL), support.random_params(support.MODEL),
+                 input_transform=input_t, output_transform=output_t)  # fmt: skip
+    with pytest.raises(PolicyError, match=r"images/front .*\(32, 32, 3\).*\(28, 28, 3\)"):
+        pol.infer(support.raw_observation(0))
+
+
+def test_a_loaded_checkpoint_answers_like_the_policy_it_was_saved_from(policy, tokenizer, tmp_path):
+    run = support.write_checkpoint(
+        tmp_path / "run", support.train_config(tokenizer=tokenizer),
+        support.random_params(support.MODEL), support.norm_stats(), step=3,
+    )  # fmt: skip
+    loaded = load_served_policy(str(run))
+    assert loaded.metadata["step"] == 3 and loaded.metadata["norm_stats_source"] == "checkpoint"
+    assert loaded.metadata["tokenizer_source"] == str(tokenizer)
+    obs = support.raw_observation(0)
+    np.testing.assert_allclose(loaded.infer(obs)["actions"], policy.infer(obs)["actions"],
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+
+
+def test_params_of_another_model_are_refused_naming_the_leaf(tokenizer, tmp_path):
+    small = dataclasses.replace(support.MODEL, action_horizon=4, adapter_hidden=16)
+    run = support.write_checkpoint(
+        tmp_path / "run", support.train_config(tokenizer=tokenizer),
+        support.random_params(small), support.norm_stats(),
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"pano_adapter/.*has shape"):
+        load_policy(run, lambda meta, cfg: (None, None))
