@@ -51,9 +51,9 @@ TINY_MODEL = ModelConfig(
 )
 
 
-def _debug(method: str) -> TrainConfig:
+def _debug(method: str, name: str | None = None) -> TrainConfig:
     return TrainConfig(
-        name="debug" if method == "panovla" else f"debug_{method}",
+        name=name or f"debug_{method}",
         model=dataclasses.replace(TINY_MODEL, method=method),
         data=DataConfig(source="synthetic", num_workers=0, augment=False, synthetic_size=16),
         optimizer=OptimizerConfig(peak_lr=3e-3, warmup_steps=20),
@@ -77,7 +77,7 @@ def _full(method: str, task: str | None = None, pano_size: str = "100m") -> Trai
 
 
 def _build_registry() -> dict[str, typing.Callable[[], TrainConfig]]:
-    reg: dict[str, typing.Callable[[], TrainConfig]] = {"debug": lambda: _debug("panovla")}
+    reg: dict[str, typing.Callable[[], TrainConfig]] = {"debug": lambda: _debug("panovla", "debug")}
     for m in METHODS:
         reg[f"debug_{m}"] = lambda m=m: _debug(m)
         reg[m] = lambda m=m: _full(m)

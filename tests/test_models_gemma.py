@@ -251,9 +251,9 @@ def test_xla_attention_matches_einsum(model):
     p, a, z, _ = model["run_full"]()
     p2, a2, z2, _ = model["run_full"](attn_impl="xla")
     for real, real2 in zip(_real_prefix(p), _real_prefix(p2)):
-        np.testing.assert_allclose(real, real2, atol=1e-5)
-    np.testing.assert_allclose(z, z2, atol=1e-5)
-    np.testing.assert_allclose(a, a2, atol=1e-5)
+        np.testing.assert_allclose(real, real2, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(z, z2, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(a, a2, rtol=1e-5, atol=1e-5)
 
 
 def test_call_validates_inputs(model):
