@@ -169,7 +169,8 @@ def main(argv=None) -> int:
         failures.close()
     print(f"task {args.task}: {args.episodes} attempts")
     for s, (ok, n) in tally.items():
-        print(f"  {s:>12}: {ok}/{n} succeeded ({100.0 * ok / n:.1f}%)")
+        if n:  # fewer attempts than settings leaves some untried
+            print(f"  {s:>12}: {ok}/{n} succeeded ({100.0 * ok / n:.1f}%)")
     total_ok = sum(ok for ok, _ in tally.values())
     print(f"  {'all':>12}: {total_ok}/{args.episodes} ({100.0 * total_ok / args.episodes:.1f}%)")
     print(

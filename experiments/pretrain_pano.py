@@ -45,10 +45,20 @@ def load_frames(roots, pano_size, max_frames: int, seed: int):
                     f"{root}: frame {i} has no {key!r} extra; collect with experiments.collect"
                 )
         erps.append(cv2.resize(frame["pano"], (w, h), interpolation=cv2.INTER_AREA))
-        segs.append(cv2.resize(extras["pano_seg"].astype(np.int32).squeeze(), (w, h),
-                               interpolation=cv2.INTER_NEAREST))
-        depths.append(cv2.resize(extras["pano_depth"].astype(np.float32).squeeze(), (w, h),
-                                 interpolation=cv2.INTER_NEAREST))
+        segs.append(
+            cv2.resize(
+                extras["pano_seg"].astype(np.int32).squeeze(),
+                (w, h),
+                interpolation=cv2.INTER_NEAREST,
+            )
+        )
+        depths.append(
+            cv2.resize(
+                extras["pano_depth"].astype(np.float32).squeeze(),
+                (w, h),
+                interpolation=cv2.INTER_NEAREST,
+            )
+        )
     erp = np.stack(erps).astype(np.float32) / 127.5 - 1.0
     seg = np.stack(segs).astype(np.int32)
     depth = np.stack(depths)
@@ -57,8 +67,19 @@ def load_frames(roots, pano_size, max_frames: int, seed: int):
     return erp, seg, depth, valid
 
 
-def train(erp, seg, depth, valid, *, variant: str, steps: int, batch: int, lr: float, seed: int,
-          progress: bool = True):
+def train(
+    erp,
+    seg,
+    depth,
+    valid,
+    *,
+    variant: str,
+    steps: int,
+    batch: int,
+    lr: float,
+    seed: int,
+    progress: bool = True,
+):
     cfg = pano_encoder.get_config(variant)
     enc = pano_encoder.PanoEncoder(cfg)
     n_eval = max(1, len(erp) // 10)
@@ -82,8 +103,9 @@ def train(erp, seg, depth, valid, *, variant: str, steps: int, batch: int, lr: f
     history = []
     for i in tqdm(range(steps), desc="pretrain_pano", disable=not progress):
         idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=False)
-        params, opt_state, metrics = step(params, opt_state, erp[idx], seg[idx], depth[idx],
-                                          valid[idx])
+        params, opt_state, metrics = step(
+            params, opt_state, erp[idx], seg[idx], depth[idx], valid[idx]
+        )
         if i == 0 or (i + 1) % max(1, steps // 10) == 0:
             history.append({"step": i + 1, **{k: float(v) for k, v in metrics.items()}})
     ev = evaluate(params, erp[:n_eval], seg[:n_eval], depth[:n_eval], valid[:n_eval])
@@ -99,8 +121,9 @@ def prediction_sheet(enc, params, erp, seg, depth, path: Path, n: int = 3) -> No
     palette = (np.random.default_rng(0).uniform(0, 255, (256, 3))).astype(np.uint8)
 
     def up(x, nearest=True):
-        return cv2.resize(x, (w, h), interpolation=cv2.INTER_NEAREST if nearest else
-                          cv2.INTER_LINEAR)
+        return cv2.resize(
+            x, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+        )
 
     def depth_rgb(d):
         d = np.clip(d / 6.0, 0, 1)
@@ -109,9 +132,18 @@ def prediction_sheet(enc, params, erp, seg, depth, path: Path, n: int = 3) -> No
     rows = []
     for i in range(min(n, len(erp))):
         rgb = ((erp[i] + 1) * 127.5).astype(np.uint8)
-        rows.append(np.concatenate([
-            rgb, palette[seg[i] % 256], up(palette[pred_seg[i] % 256]),
-            depth_rgb(depth[i]), up(depth_rgb(pred_depth[i]))], axis=1))
+        rows.append(
+            np.concatenate(
+                [
+                    rgb,
+                    palette[seg[i] % 256],
+                    up(palette[pred_seg[i] % 256]),
+                    depth_rgb(depth[i]),
+                    up(depth_rgb(pred_depth[i])),
+                ],
+                axis=1,
+            )
+        )
     cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1])
 
 
@@ -133,7 +165,7 @@ def main(argv=None) -> int:
             return 2
     try:
         pano_encoder.get_config(args.variant)
-    except ValueError as e:
+    except (KeyError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     size = (args.pano_height, 2 * args.pano_height)
@@ -145,11 +177,24 @@ def main(argv=None) -> int:
         return 2
     print(f"{len(erp)} ERP frames at {size[0]}x{size[1]} loaded in {time.time() - t0:.1f}s")
     params, history, metrics, enc = train(
-        erp, seg, depth, valid, variant=args.variant, steps=args.steps, batch=args.batch,
-        lr=args.lr, seed=args.seed,
+        erp,
+        seg,
+        depth,
+        valid,
+        variant=args.variant,
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
     )
-    meta = {"variant": args.variant, "pano_size": list(size), "steps": args.steps,
-            "history": history, "eval": metrics, "data": [str(d) for d in args.data]}
+    meta = {
+        "variant": args.variant,
+        "pano_size": list(size),
+        "steps": args.steps,
+        "history": history,
+        "eval": metrics,
+        "data": [str(d) for d in args.data],
+    }
     out = Path(args.out)
     enc_ckpt.save(out, params, meta)
     prediction_sheet(enc, params, erp, seg, depth, out / "predictions.png")

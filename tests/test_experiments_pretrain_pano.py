@@ -1,0 +1,87 @@
+"""Panorama-encoder pretraining on collected ERP frames, and loading it into a PanoVLA run."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import collect, configs, pretrain_pano
+from panovla_jax.models import pano_encoder_checkpoint
+from panovla_jax.models.panovla import PanoVLAModel
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pano") / "data"
+    rc = collect.main(
+        [
+            "--task",
+            "move_pen",
+            "--episodes",
+            "1",
+            "--out",
+            str(root),
+            "--image-size",
+            "16",
+            "--pano-height",
+            "16",
+        ]
+    )
+    assert rc == 0
+    return root
+
+
+@pytest.mark.timeout(300)
+def test_pretraining_learns_and_the_encoder_loads_into_panovla(dataset, tmp_path):
+    out = tmp_path / "enc"
+    rc = pretrain_pano.main(
+        [
+            "--data",
+            str(dataset),
+            "--out",
+            str(out),
+            "--variant",
+            "tiny",
+            "--pano-height",
+            "16",
+            "--steps",
+            "40",
+            "--batch",
+            "4",
+            "--lr",
+            "3e-3",
+            "--max-frames",
+            "60",
+        ]
+    )
+    assert rc == 0
+    meta = json.loads((out / "encoder.json").read_text())
+    first, last = meta["history"][0], meta["history"][-1]
+    assert last["seg_loss"] < first["seg_loss"] and last["depth_log_l1"] < first["depth_log_l1"]
+    assert (out / "predictions.png").stat().st_size > 0
+
+    # What the trainer does with `pano_encoder=DIR`: overlay it onto the model's params.
+    shapes = PanoVLAModel(configs.get_config("debug").model).param_shapes()
+    params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    loaded = pano_encoder_checkpoint.overlay(params, out, "tiny")
+    saved, _ = pano_encoder_checkpoint.load(out)
+    for a, b in zip(jax.tree.leaves(loaded["pano_encoder"]), jax.tree.leaves(saved)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.any(jax.tree.leaves(loaded["action_in_proj"])[0])  # the rest untouched
+    with pytest.raises(ValueError, match="variant 'tiny' but the model uses 'base'"):
+        pano_encoder_checkpoint.overlay(params, out, "base")
+
+
+def test_bad_inputs_are_named(tmp_path, dataset, capsys):
+    assert pretrain_pano.main(["--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "not a dataset" in capsys.readouterr().err
+    assert (
+        pretrain_pano.main(
+            ["--data", str(dataset), "--out", str(tmp_path / "o"), "--variant", "huge"]
+        )
+        == 2
+    )
+    assert "huge" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="encoder.json"):
+        pano_encoder_checkpoint.load(tmp_path)
