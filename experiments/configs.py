@@ -65,10 +65,10 @@ def _debug(method: str, name: str | None = None) -> TrainConfig:
     )
 
 
-def _full(method: str, task: str | None = None, pano_size: str = "100m") -> TrainConfig:
-    name = method if task is None else f"{method}_{task}"
-    if task is not None and pano_size != "100m":
-        name = f"{method}_{pano_size}_{task}"
+def _full(
+    method: str, task: str | None = None, pano_size: str = "100m", name: str | None = None
+) -> TrainConfig:
+    name = name or (method if task is None else f"{method}_{task}")
     return TrainConfig(
         name=name,
         model=ModelConfig(method=method, pano_expert_variant=f"pano_{pano_size}"),
@@ -86,7 +86,8 @@ def _build_registry() -> dict[str, typing.Callable[[], TrainConfig]]:
     for m in ("panovla", "panovla_siglip"):
         for size in PANO_EXPERT_SIZES:
             for t in TASKS:
-                reg[f"{m}_{size}_{t}"] = lambda m=m, s=size, t=t: _full(m, t, s)
+                name = f"{m}_{size}_{t}"
+                reg[name] = lambda m=m, s=size, t=t, n=name: _full(m, t, s, n)
     return reg
 
 

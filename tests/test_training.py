@@ -47,8 +47,9 @@ def test_frozen_params_stay_trainable_ones_move_and_optimizer_holds_only_trainab
     data = SyntheticSource(cfg.model, 4, 8, 0)
     for _ in range(2):
         state, metrics = tr.step_fn(state, next(data))
-    jax.tree.map(np.testing.assert_array_equal, frozen_before, jax.tree.map(np.asarray,
-                                                                            state.frozen))
+    jax.tree.map(
+        np.testing.assert_array_equal, frozen_before, jax.tree.map(np.asarray, state.frozen)
+    )
     moved = jax.tree.map(
         lambda a, b: bool(np.any(a != np.asarray(b))), trainable_before, state.trainable
     )
@@ -166,10 +167,15 @@ SHARDING_SCRIPT = textwrap.dedent(
 
 @pytest.mark.timeout(400)
 def test_one_step_on_a_data_fsdp_mesh_of_8_cpu_devices_matches_one_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8"
+    env = dict(os.environ, XLA_FLAGS=flags.strip())
     proc = subprocess.run(
-        [sys.executable, "-c", SHARDING_SCRIPT], env=env, cwd=REPO, capture_output=True,
-        text=True, timeout=380,
+        [sys.executable, "-c", SHARDING_SCRIPT],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=380,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])

@@ -185,13 +185,28 @@ def apply_rope(x: Array, positions: Array, max_wavelength: int = ROPE_MAX_WAVELE
 ATTENTION_IMPLEMENTATIONS = ("einsum", "xla", "cudnn")
 
 
+def open_empty_rows(mask: Array) -> Array:
+    """mask [b, t, s] with every fully masked query row opened to all keys.
+
+    A padding query attends to nothing; the reference path still gives it a finite (uniform)
+    row, but a fused kernel's softmax over an all-masked row is undefined and may be NaN, and a
+    NaN there would reach the weight gradients through 0 * NaN. Nothing real attends to a
+    padding token, so what such a row holds never reaches a real output; rows with at least
+    one allowed key are unchanged.
+    """
+    return mask | ~jnp.any(mask, axis=-1, keepdims=True)
+
+
 def attention(q: Array, k: Array, v: Array, mask: Array, implementation: str = "einsum") -> Array:
     """Grouped-query attention of all tokens of a pass.
 
     q: [b, t, n, h] (post-RoPE), k, v: [b, s, k, h] (post-RoPE keys), mask: [b, t, s] bool.
     Returns [b, t, n, h] in v's dtype. "einsum" is the reference path (float32 logits scaled by
     h**-0.5, masked logits set to a large negative value); "xla" / "cudnn" call
-    jax.nn.dot_product_attention with that implementation.
+    jax.nn.dot_product_attention with that implementation ("cudnn": the fused flash kernel,
+    bf16/fp16 inputs only, the mask passed as an additive bias). On real query rows all three
+    agree within bf16 rounding; fully masked (padding) rows differ but stay finite, see
+    `open_empty_rows`.
     """
     b, t, n, h = q.shape
     num_kv = k.shape[2]
@@ -206,7 +221,12 @@ def attention(q: Array, k: Array, v: Array, mask: Array, implementation: str = "
         return out.reshape(b, t, n, h)
     if implementation in ("xla", "cudnn"):
         return jax.nn.dot_product_attention(
-            q, k, v, mask=mask[:, None, :, :], scale=scale, implementation=implementation
+            q,
+            k,
+            v,
+            mask=open_empty_rows(mask)[:, None, :, :],
+            scale=scale,
+            implementation=implementation,
         )
     raise ValueError(
         f"unknown attention implementation {implementation!r}; "
@@ -411,6 +431,9 @@ class Module(nn.Module):
     remat: bool = True  # rematerialise each scanned layer in the backward pass
     remat_policy: str = "nothing_saveable"  # name in jax.checkpoint_policies, used when remat
     attn_impl: str = "einsum"  # attention implementation, see `attention`
+    # Layers per iteration of the layer scan (1 = a loop; depth = straight-line code, which
+    # trades compile time for fewer loop steps and static weight slices at small batch).
+    scan_unroll: int = 1
 
     def __post_init__(self):
         validate_experts(self.configs, self.adarms)
@@ -418,6 +441,10 @@ class Module(nn.Module):
             raise ValueError(
                 f"unknown attention implementation {self.attn_impl!r}; "
                 f"choose one of {ATTENTION_IMPLEMENTATIONS}"
+            )
+        if not 1 <= self.scan_unroll <= self.configs[0].depth:
+            raise ValueError(
+                f"scan_unroll must be in 1..depth ({self.configs[0].depth}), got {self.scan_unroll}"
             )
         if not hasattr(jax.checkpoint_policies, self.remat_policy):
             raise ValueError(
@@ -440,6 +467,7 @@ class Module(nn.Module):
             split_rngs={"params": True},
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
             length=self.configs[0].depth,
+            unroll=self.scan_unroll,
         )(configs=tuple(self.configs), attn_impl=self.attn_impl)
         self.final_norms = [
             RMSNorm(name=_suffixed("final_norm", i)) for i in range(len(self.configs))

@@ -61,6 +61,10 @@ class ModelConfig:
     remat: bool = True  # rematerialise scanned layers in the backward pass
     remat_policy: str = "nothing_saveable"  # jax.checkpoint_policies name for the scanned layers
     attn_impl: str = "einsum"  # attention kernel: "einsum" (reference), "xla" or "cudnn"
+    vision_attn_impl: str = "einsum"  # SigLIP's attention: "einsum" (flax's), "xla" or "cudnn"
+    # Sampling runs the Gemma layer stack as straight-line code instead of a loop over layers:
+    # static weight slices instead of per-layer copies; training passes always loop.
+    inference_unroll: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -134,6 +138,7 @@ class PaliGemma(nn.Module):
     """The VLM side, named as in the public tree: `llm` (all experts) and `img` (SigLIP)."""
 
     config: ModelConfig
+    unroll_layers: bool = False  # Gemma layers as straight-line code (same parameters)
 
     def setup(self):
         cfg = self.config
@@ -146,9 +151,13 @@ class PaliGemma(nn.Module):
             remat=cfg.remat,
             remat_policy=cfg.remat_policy,
             attn_impl=cfg.attn_impl,
+            scan_unroll=experts[0].depth if self.unroll_layers else 1,
         )
         self.img = siglip.Module(
-            variant=cfg.siglip_variant, num_classes=experts[0].width, dtype_mm=cfg.dtype
+            variant=cfg.siglip_variant,
+            num_classes=experts[0].width,
+            dtype_mm=cfg.dtype,
+            attn_impl=cfg.vision_attn_impl,
         )
 
 
@@ -156,12 +165,13 @@ class PanoVLA(nn.Module):
     """All five methods; `config.method` decides which blocks exist and what feeds them."""
 
     config: ModelConfig
+    unroll_layers: bool = False  # see PaliGemma
 
     def setup(self):
         cfg = self.config
         experts = cfg.expert_configs()
         action_width = experts[1].width
-        self.PaliGemma = PaliGemma(cfg)
+        self.PaliGemma = PaliGemma(cfg, self.unroll_layers)
         self.action_in_proj = nn.Dense(action_width)
         self.action_out_proj = nn.Dense(cfg.action_dim)
         self.time_mlp_in = nn.Dense(action_width)
@@ -297,6 +307,12 @@ class PanoVLAModel:
     def module(self) -> PanoVLA:
         return PanoVLA(self.config)
 
+    @property
+    def inference_module(self) -> PanoVLA:
+        """The module the KV-cached sampler runs: the same parameters, layers unrolled when
+        `config.inference_unroll`."""
+        return PanoVLA(self.config, unroll_layers=self.config.inference_unroll)
+
     def init(self, rng: jax.Array, batch_size: int = 1) -> dict:
         """Fresh float32 parameters (every block of the method)."""
         obs = self.config.fake_observation(batch_size)
@@ -338,7 +354,7 @@ class PanoVLAModel:
 
     def encode_context(self, params: dict, observation: Observation):
         """Prefix (and panorama block) into the KV cache: (kv_cache, context_mask [b, s])."""
-        module = self.module
+        module = self.inference_module
         variables = {"params": params}
         dtype = jnp.dtype(self.config.dtype)
 
@@ -384,7 +400,7 @@ class PanoVLAModel:
             outputs, _ = mdl.llm(experts, positions, mask, conds, kv_cache)
             return mdl.project_actions(outputs[1])
 
-        return nn.apply(run, self.module)({"params": params})
+        return nn.apply(run, self.inference_module)({"params": params})
 
     def sample_actions(
         self, params: dict, rng: jax.Array, observation: Observation, num_steps: int = 10

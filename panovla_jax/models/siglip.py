@@ -15,6 +15,7 @@ Einsum axis letters used in this module: none (all products are flax Dense/Conv/
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 
 import flax.linen as nn
@@ -23,6 +24,15 @@ import jax.numpy as jnp
 import numpy as np
 
 Array = jax.Array
+
+# "einsum": flax's default attention (the reference); "xla" / "cudnn": the named implementation
+# of jax.nn.dot_product_attention ("cudnn" is the fused flash kernel, bf16/fp16 only).
+ATTENTION_IMPLEMENTATIONS = ("einsum", "xla", "cudnn")
+
+
+def _fused_attention(query: Array, key: Array, value: Array, *, implementation: str) -> Array:
+    """[b, n, heads, h] queries/keys/values -> [b, n, heads, h]; scale h**-0.5, no mask."""
+    return jax.nn.dot_product_attention(query, key, value, implementation=implementation)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,16 +104,23 @@ class Encoder1DBlock(nn.Module):
     dropout: float  # dropout rate after attention and MLP
     deterministic: bool  # True disables dropout (inference)
     dtype_mm: str  # matmul dtype
+    attn_impl: str = "einsum"  # one of ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, x: Array) -> tuple[Array, None]:
         """x: [b, n, c] -> ([b, n, c], None); the None is nn.scan's (empty) per-step output."""
         y = nn.LayerNorm(dtype=self.dtype_mm)(x)
+        fused = {}
+        if self.attn_impl != "einsum":
+            fused["attention_fn"] = functools.partial(
+                _fused_attention, implementation=self.attn_impl
+            )
         y = nn.MultiHeadDotProductAttention(
             num_heads=self.num_heads,
             kernel_init=nn.initializers.xavier_uniform(),
             deterministic=True,
             dtype=self.dtype_mm,
+            **fused,
         )(y, y)
         y = nn.Dropout(rate=self.dropout)(y, self.deterministic)
         x = x + y
@@ -125,6 +142,7 @@ class Encoder(nn.Module):
     remat: bool  # rematerialise each block in the backward pass
     remat_policy: str  # name in jax.checkpoint_policies
     dtype_mm: str  # matmul dtype
+    attn_impl: str = "einsum"  # one of ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -142,6 +160,7 @@ class Encoder(nn.Module):
             dropout=self.dropout,
             deterministic=self.deterministic,
             dtype_mm=self.dtype_mm,
+            attn_impl=self.attn_impl,
         )
         if self.scan:
             x, _ = nn.scan(
@@ -169,6 +188,7 @@ class Module(nn.Module):
     remat: bool = True  # rematerialise each encoder block
     remat_policy: str = "nothing_saveable"  # name in jax.checkpoint_policies
     dtype_mm: str = "bfloat16"  # matmul dtype inside the encoder and head
+    attn_impl: str = "einsum"  # attention kernel, one of ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, image: Array, train: bool = False) -> tuple[Array, dict[str, Array]]:
@@ -179,6 +199,11 @@ class Module(nn.Module):
         encoder output, "pre_logits" [b, n, width] the pooled tokens before the head.
         """
         config = decode_variant(self.variant)
+        if self.attn_impl not in ATTENTION_IMPLEMENTATIONS:
+            raise ValueError(
+                f"unknown SigLIP attention implementation {self.attn_impl!r}; "
+                f"choose one of {ATTENTION_IMPLEMENTATIONS}"
+            )
         if image.ndim != 4 or image.shape[-1] != 3:
             raise ValueError(f"SigLIP expects images [b, h, w, 3], got shape {image.shape}")
         p = config.patch_size
@@ -226,6 +251,7 @@ class Module(nn.Module):
             remat=self.remat,
             remat_policy=self.remat_policy,
             dtype_mm=self.dtype_mm,
+            attn_impl=self.attn_impl,
             name="Transformer",
         )(x.astype(self.dtype_mm))
         out["encoded"] = x
