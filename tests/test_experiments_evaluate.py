@@ -18,19 +18,18 @@ def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     tok = support.make_tokenizer(root)
     cfg = support.train_config(tokenizer=tok)
-    run = support.write_checkpoint(root / "run", cfg, support.random_params(cfg.model),
-                                   support.norm_stats())
+    run = support.write_checkpoint(
+        root / "run", cfg, support.random_params(cfg.model), support.norm_stats()
+    )
     return run
 
 
 @pytest.mark.timeout(400)
 def test_evaluate_two_trials_writes_table_json_plot_and_video(tiny_run, tmp_path, capsys):
     out = tmp_path / "eval"
-    rc = evaluate.main([
-        "--checkpoint", str(tiny_run), "--task", "move_pen", "--setting", "left",
-        "--trials", "2", "--envs", "2", "--max-steps", "12", "--steps-per-chunk", "6",
-        "--video-envs", "2", "--out", str(out),
-    ])
+    flags = "--task move_pen --setting left --trials 2 --envs 2 --max-steps 12"
+    flags += " --steps-per-chunk 6 --video-envs 2"
+    rc = evaluate.main(["--checkpoint", str(tiny_run), "--out", str(out), *flags.split()])
     assert rc == 0
     results = json.loads((out / "results.json").read_text())
     assert len(results) == 1
@@ -52,8 +51,8 @@ def test_evaluate_two_trials_writes_table_json_plot_and_video(tiny_run, tmp_path
 def test_evaluate_rejects_unknown_setting_and_missing_checkpoint(tiny_run, tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(tmp_path / "nope"), "--task", "move_pen"]) == 2
     assert "no checkpoint directory" in capsys.readouterr().err
-    assert evaluate.main(["--checkpoint", str(tiny_run), "--task", "move_pen", "--setting",
-                          "behind", "--out", str(tmp_path / "o")]) == 2
+    argv = ["--checkpoint", str(tiny_run), "--out", str(tmp_path / "o")]
+    assert evaluate.main([*argv, *"--task move_pen --setting behind".split()]) == 2
     err = capsys.readouterr().err
     assert "behind" in err and "front" in err
     assert not Path(tmp_path / "o" / "results.json").exists()
