@@ -37,6 +37,7 @@ class FlopCount:
     forward: float  # model FLOPs of one forward pass
     train: float  # forward + backward under the counting rules above
     detail: dict  # per-part forward FLOPs
+    tokens: dict  # tokens per block: prefix, pano, action
 
 
 def count(
@@ -102,7 +103,8 @@ def count(
         + 3 * (attn_pano + attn_act)
         + (1 if enc_frozen else 3) * pano_encoder_forward
     )
-    return FlopCount(forward=forward, train=float(train), detail=detail)
+    tokens = {"prefix": t_prefix, "pano": t_pano, "action": t_act}
+    return FlopCount(forward=forward, train=float(train), detail=detail, tokens=tokens)
 
 
 def sample_flops(cfg: ModelConfig, num_steps: int = 10, **kw) -> float:
@@ -110,12 +112,9 @@ def sample_flops(cfg: ModelConfig, num_steps: int = 10, **kw) -> float:
     c = count(cfg, **kw)
     d = c.detail
     experts = cfg.expert_configs()
-    t_ctx = cfg.num_pano_tokens * cfg.uses_pano_expert
-    t_ctx += (3 + (cfg.method in ("pi05_pano", "pi05_stacked_pano"))) * (
-        (cfg.image_size[0] // 14) * (cfg.image_size[1] // 14)
-    ) + cfg.max_token_len
+    t_ctx = c.tokens["prefix"] + c.tokens["pano"]
     heads_dim = experts[0].num_heads * experts[0].head_dim
-    t_act = cfg.action_horizon
+    t_act = c.tokens["action"]
     attn_step = 4 * experts[0].depth * t_act * (t_ctx + t_act) * heads_dim
     context = d["siglip"] + d["vlm_expert"] + d["pano_expert"] + d["pano_encoder"]
     context += d["attention"] - attn_step
