@@ -1,12 +1,13 @@
 """Closed-loop evaluation in batched MJX: SCR, SR, per-stage curves, Wilson 95% intervals.
 
-`python -m experiments.evaluate --checkpoint DIR [DIR ...] --task T [--trials N]
+`python -m experiments.evaluate --checkpoint DIR [DIR ...] --task T [T ...] [--trials N]
     [--setting S ...] [--envs N] [--steps-per-chunk 8] [--out DIR]`
 
-For every checkpoint × spatial setting, N trials run as batches of `--envs` parallel MJX envs:
-the policy sees the three local views, the ERP panorama and the state, predicts a 32-step
-chunk, the envs execute `--steps-per-chunk` of it (relative actions made absolute by the
-policy's output transform), repeat until the episode ends. Writes `results.json`, a per-stage
+For every checkpoint × task × spatial setting, N trials run as batches of `--envs` parallel
+MJX envs: the policy sees the three local views, the ERP panorama and the state, predicts a
+32-step chunk, the envs execute `--steps-per-chunk` of it (relative actions made absolute by
+the policy's output transform), repeat until the episode ends. Writes `results.json`,
+`results.md` (one row per checkpoint and task), a per-stage
 bar chart `stages_<task>.png` (bars: stage completion; dashed: cumulative success, as the
 paper's Wipe Table figure) and `rollouts_<task>.mp4` (panorama and local views side by side).
 """
@@ -178,52 +179,63 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
 
 
 def table(results: list[dict]) -> str:
-    lines = ["| method | checkpoint | trials | SCR | SR (95% CI) |", "|---|---|---|---|---|"]
+    lines = [
+        "| task | method | checkpoint | trials | SCR | SR (95% CI) |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in results:
         o = r["overall"]
         lo, hi = o["sr_ci"]
         lines.append(
-            f"| {r['method']} | {Path(r['checkpoint']).name} | {o['num_trials']} | "
+            f"| {r['task']} | {r['method']} | {Path(r['checkpoint']).name} | {o['num_trials']} | "
             f"{100 * o['scr']:.1f}% | {100 * o['sr']:.1f}% ({100 * lo:.0f}–{100 * hi:.0f}%) |"
         )
     return "\n".join(lines)
 
 
-def run(args) -> list[dict]:
-    task = get_task(args.task)
-    settings = args.setting or list(task.settings)
+def _settings_for(task_name: str, requested: list[str] | None) -> list[str]:
+    task = get_task(task_name)
+    settings = requested or list(task.settings)
     unknown = [s for s in settings if s not in task.settings]
     if unknown:
-        raise ValueError(f"task {args.task} has settings {list(task.settings)}, not {unknown}")
+        raise ValueError(f"task {task_name} has settings {list(task.settings)}, not {unknown}")
+    return settings
+
+
+def run(args) -> list[dict]:
+    """The sweep: every checkpoint × task × spatial setting."""
+    plan = {task: _settings_for(task, args.setting) for task in args.task}  # check all first
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
-    for ckpt in args.checkpoint:
-        t0 = time.time()
-        r = evaluate_checkpoint(
-            ckpt,
-            args.task,
-            trials=args.trials,
-            settings=settings,
-            envs=args.envs,
-            steps_per_chunk=args.steps_per_chunk,
-            max_steps=args.max_steps,
-            seed=args.seed,
-            num_steps=args.num_steps,
-            video_envs=args.video_envs,
-        )
-        r["wall_s"] = time.time() - t0
-        t = r["timing"]
-        t["env_steps_per_s"] = t["env_steps"] / max(
-            t["policy_s"] + t["sim_s"] + t["render_s"], 1e-9
-        )
-        results.append(r)
-    frames = next((r["frames"] for r in results if r["frames"]), [])
-    if frames:
-        write_video(frames, out / f"rollouts_{args.task}.mp4", fps=25 / args.steps_per_chunk)
-    for r in results:
-        r.pop("frames")
-    plot_stages(results, out / f"stages_{args.task}.png")
+    for task, settings in plan.items():
+        task_results = []
+        for ckpt in args.checkpoint:
+            t0 = time.time()
+            r = evaluate_checkpoint(
+                ckpt,
+                task,
+                trials=args.trials,
+                settings=settings,
+                envs=args.envs,
+                steps_per_chunk=args.steps_per_chunk,
+                max_steps=args.max_steps,
+                seed=args.seed,
+                num_steps=args.num_steps,
+                video_envs=args.video_envs,
+            )
+            r["wall_s"] = time.time() - t0
+            t = r["timing"]
+            busy = t["policy_s"] + t["sim_s"] + t["render_s"]
+            t["env_steps_per_s"] = t["env_steps"] / max(busy, 1e-9)
+            task_results.append(r)
+        frames = next((r["frames"] for r in task_results if r["frames"]), [])
+        if frames:
+            write_video(frames, out / f"rollouts_{task}.mp4", fps=25 / args.steps_per_chunk)
+        for r in task_results:
+            r.pop("frames")
+        plot_stages(task_results, out / f"stages_{task}.png")
+        results.extend(task_results)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(table(results) + "\n")
     return results
@@ -232,7 +244,7 @@ def run(args) -> list[dict]:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--checkpoint", nargs="+", required=True, help="run directories")
-    p.add_argument("--task", required=True)
+    p.add_argument("--task", nargs="+", required=True, help="one or more tasks (a sweep)")
     p.add_argument("--trials", type=int, default=15, help="trials per spatial setting")
     p.add_argument("--setting", nargs="*", help="spatial settings (default: all of the task)")
     p.add_argument("--envs", type=int, default=16, help="parallel envs per batch")
@@ -259,7 +271,7 @@ def main(argv=None) -> int:
             f"{Path(r['checkpoint']).name}: {t['env_steps']} env-steps, policy {t['policy_s']:.1f}"
             f" s, sim {t['sim_s']:.1f} s, render {t['render_s']:.1f} s"
         )
-    print(f"wrote {args.out}/results.json, stages_{args.task}.png, rollouts_{args.task}.mp4")
+    print(f"wrote {args.out}/results.json, results.md, stages_<task>.png, rollouts_<task>.mp4")
     return 0
 
 
