@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments import configs
-from panovla_jax.training import checkpoint, freeze, sharding
+from panovla_jax.training import checkpoint, freeze, sharding, train_state
 from panovla_jax.training import trainer as trainer_lib
 from panovla_jax.training.config import TrainConfig
 from panovla_jax.training.synthetic import SyntheticSource
@@ -92,13 +92,13 @@ def run(
             trainer.state_shardings.opt_state,
         )
         params, opt_state, meta = checkpoint.restore(mngr, start, abstract_params, abstract_opt)
-        fresh = trainer.init_state()
         trainable, frozen = freeze.partition(params, cfg.frozen)
-        state = fresh.replace(
+        state = train_state.TrainState(
             step=jax.numpy.asarray(meta["step"], jax.numpy.int32),
             trainable=trainable,
-            frozen=jax.tree.map(lambda a, b: a.astype(b.dtype), frozen, fresh.frozen),
+            frozen=frozen,
             opt_state=opt_state,
+            rng=trainer.state_rng(),
         )
         data.set_state(_loader_state_from_json(meta["loader_state"]))
         print(f"resumed {run_dir} at step {start}", flush=True)

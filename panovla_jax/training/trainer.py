@@ -48,6 +48,11 @@ class Trainer:
     def abstract_state(self) -> train_state.TrainState:
         return jax.eval_shape(self._create, jax.random.key_data(jax.random.key(0)))
 
+    def state_rng(self) -> jax.Array:
+        """The train state's base key data (what init_state puts in `rng`)."""
+        rng = jax.random.key(self.config.seed)
+        return jax.random.key_data(jax.random.split(rng)[1])
+
     def _create(self, rng_data, params=None):
         rng = jax.random.wrap_key_data(rng_data)
         init_rng, state_rng = jax.random.split(rng)
