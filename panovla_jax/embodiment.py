@@ -149,12 +149,18 @@ ACTION_UPPER = np.concatenate(
 ).astype(np.float32)
 
 
-def clip_action(action: np.ndarray) -> np.ndarray:
-    """Clip absolute 17-D actions (..., 17) into the robot's limits; grippers rounded to {0, 1}."""
-    action = np.asarray(action, dtype=np.float32)
-    out = np.clip(action, ACTION_LOWER, ACTION_UPPER)
-    out[..., ACTION.gripper] = (out[..., ACTION.gripper] >= 0.5).astype(np.float32)
-    return out
+def clip_action(action, xp=np):
+    """Clip absolute 17-D actions (..., 17) into the robot's limits; grippers rounded to {0, 1}.
+
+    ``xp`` is numpy or jax.numpy (the batched sim clips inside jit). The result is a new array;
+    float inputs keep their precision.
+    """
+    out = xp.clip(xp.asarray(action), ACTION_LOWER, ACTION_UPPER)
+    grip = (out[..., ACTION.gripper] >= 0.5).astype(out.dtype)
+    if xp is np:
+        out[..., ACTION.gripper] = grip
+        return out
+    return out.at[..., ACTION.gripper].set(grip)
 
 
 def to_relative(actions, state, xp=np):

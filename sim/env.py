@@ -51,17 +51,6 @@ def _wrap(angle, xp):
     return xp.arctan2(xp.sin(angle), xp.cos(angle))
 
 
-def clip_action(action, xp=np):
-    """Absolute actions [..., 17] clipped into the robot's limits, grippers rounded to {0, 1}."""
-    out = xp.clip(action, embodiment.ACTION_LOWER, embodiment.ACTION_UPPER)
-    grip = (out[..., embodiment.ACTION.gripper] >= 0.5).astype(out.dtype)
-    if xp is np:
-        out = np.array(out)
-        out[..., embodiment.ACTION.gripper] = grip
-        return out
-    return out.at[..., embodiment.ACTION.gripper].set(grip)
-
-
 class TaskSim:
     """Everything both envs share about one task: model, name lookups, reset and action logic."""
 
@@ -248,7 +237,7 @@ class Env:
             raise ValueError(
                 f"action must be [{self.num_envs}, {embodiment.ACTION_DIM}], got {action.shape}"
             )
-        return jax.vmap(self._step_one)(state, clip_action(action, jnp))
+        return jax.vmap(self._step_one)(state, embodiment.clip_action(action, jnp))
 
     def _reset_one(self, key):
         sim = self.sim
@@ -374,7 +363,7 @@ class MujocoEnv:
         action = np.asarray(action, np.float64)
         if action.shape != (embodiment.ACTION_DIM,):
             raise ValueError(f"action must be [{embodiment.ACTION_DIM}], got {action.shape}")
-        action = clip_action(action, np)
+        action = embodiment.clip_action(action, np)
         self.data.ctrl[:] = self.sim.action_ctrl(self.data.ctrl, action, np)
         # The same rates as TaskSim.base_ctrl, written into ctrl in place (this loop is hot).
         v = action[embodiment.ACTION.base]
