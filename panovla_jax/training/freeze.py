@@ -13,12 +13,9 @@ from collections.abc import Iterable
 
 import flax.traverse_util
 
-# Expert i > 0 suffixes a module name with `_i` (q_einsum_1, mlp_2, final_norm_1, ...).
-_EXPERT_SUFFIX = re.compile(
-    r"^(?:q_einsum|kv_einsum|attn_vec_einsum|mlp|pre_attention_norm|"
-    r"pre_ffw_norm|final_norm)_(\d+)$"
-)
+from panovla_jax.models import gemma
 
+# Expert i > 0 suffixes a module name with `_i` (q_einsum_1, mlp_2, final_norm_1, ...).
 NAMED_FILTERS = {
     # The VLM expert's language model: embedder and every unsuffixed layer module.
     "lm": "__lm__",
@@ -34,11 +31,8 @@ def expert_index(path: str) -> int | None:
     parts = path.split("/")
     if parts[:2] != ["PaliGemma", "llm"]:
         return None
-    for part in parts[2:]:
-        m = _EXPERT_SUFFIX.match(part)
-        if m:
-            return int(m.group(1))
-    return 0
+    expert = gemma.expert_of_path(parts[2:])
+    return 0 if expert is None else expert
 
 
 def _matches(path: str, pattern: str) -> bool:
