@@ -173,4 +173,9 @@ def test_bench_serving_reports_latencies(run_dir, local_policy, tmp_path):
     report = json.loads(out.read_text())
     for key in ("sample_actions_ms", "policy_infer_ms", "loopback_ms"):
         assert report[key]["n"] == 5 and 0 < report[key]["p50"] <= report[key]["p99"]
-    assert report["loopback_ms"]["p50"] >= report["sample_actions_ms"]["min"]
+    # Each round trip contains its own server-side inference, so the client's order statistics
+    # bound the server's; comparing with separately timed sample_actions would be noise on a CPU.
+    assert report["server_infer_ms"]["n"] == 5
+    for stat in ("min", "p50", "p99"):
+        assert report["loopback_ms"][stat] >= report["server_infer_ms"][stat]
+    assert report["num_steps"] == local_policy.num_steps and report["request_bytes"] > 0

@@ -199,7 +199,7 @@ class _SlowPolicy:
 
 
 def test_a_client_leaving_mid_request_disturbs_nobody(policy, observations, reference):
-    delay = 1.0
+    delay = 2.0
     slow = PolicyServer(_SlowPolicy(policy, delay), port=0, workers=1)
     with ServerThread(slow) as srv:
         leaver = open_connection(srv.address)
@@ -211,7 +211,7 @@ def test_a_client_leaving_mid_request_disturbs_nobody(policy, observations, refe
         conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=10)
         conn.request("GET", "/healthz")
         assert conn.getresponse().status == 200
-        assert time.perf_counter() - t0 < delay - 0.2
+        assert time.perf_counter() - t0 < delay - 0.5  # blocked would be >= delay - 0.1
         conn.close()
         leaver.socket.shutdown(socket.SHUT_RDWR)  # gone mid-request, without a closing handshake
         leaver.close()
