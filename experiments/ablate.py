@@ -107,7 +107,8 @@ def main(argv=None) -> int:
             return 2
         print(f"== cell {encoder} / {expert}", flush=True)
         train.run(cfg, progress=True)
-        res = evaluate.evaluate_checkpoint(
+        res = evaluate.evaluate_policy(
+            evaluate.load(cfg.run_dir, num_steps=10),
             cfg.run_dir,
             args.task,
             trials=args.trials,

@@ -27,7 +27,6 @@ import argparse
 import json
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -36,11 +35,9 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments import configs
-from experiments.serve import build_transforms, identity_norm_stats, load_served_policy
-from experiments.train import load_config
+from experiments.fresh_policy import fresh_policy
+from experiments.serve import load_served_policy
 from panovla_jax import embodiment
-from panovla_jax.models.panovla import PanoVLAModel
-from panovla_jax.models.tokenizer import format_prompt, train_tiny_sentencepiece
 from panovla_jax.policy import Policy
 from panovla_jax.serving import protocol
 from panovla_jax.serving.client import PolicyClient
@@ -57,20 +54,6 @@ def stats(ms: list[float]) -> dict:
         "max": float(a.max()),
         "n": int(a.size),
     }
-
-
-def random_policy(config_name: str, overrides, tokenizer: str | None, num_steps: int) -> Policy:
-    """A policy of a config with fresh weights (no checkpoint needed)."""
-    cfg = load_config(config_name, overrides)
-    model = PanoVLAModel(cfg.model)
-    params = jax.jit(model.init)(jax.random.key(cfg.seed))
-    if tokenizer is None:
-        rng = np.random.default_rng(0)
-        text = [format_prompt("pick up the object", rng.integers(0, 256, 17)) for _ in range(50)]
-        tokenizer = str(train_tiny_sentencepiece(Path(tempfile.mkdtemp()) / "tok", text))
-    input_t, output_t = build_transforms(identity_norm_stats(), cfg.model, tokenizer)
-    return Policy(model, params, input_transform=input_t, output_transform=output_t,
-                  num_steps=num_steps, metadata={"config": cfg.name})  # fmt: skip
 
 
 def raw_observation(rng: np.random.Generator, image_hw, pano_h: int) -> dict:
@@ -188,7 +171,7 @@ def main(argv=None) -> int:
                 num_steps=args.num_steps,
             )
         else:
-            policy = random_policy(args.config, args.overrides, args.tokenizer, args.num_steps)
+            policy = fresh_policy(args.config, args.overrides, args.tokenizer, args.num_steps)
     except (configs.ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -2,6 +2,9 @@
 
 `python -m experiments.evaluate --checkpoint DIR [DIR ...] --task T [T ...] [--trials N]
     [--setting S ...] [--envs N] [--steps-per-chunk 8] [--out DIR]`
+`python -m experiments.evaluate --config NAME [field=value ...] --task T ...`: the same loop
+    with a config's fresh random weights, for the throughput figures (env-steps/s and the
+    split between policy, physics and rendering) at sizes no checkpoint exists for yet.
 
 For every checkpoint × task × spatial setting, N trials run as batches of `--envs` parallel
 MJX envs: the policy sees the three local views, the ERP panorama and the state, predicts a
@@ -15,6 +18,7 @@ paper's Wipe Table figure) and `rollouts_<task>.mp4` (panorama and local views s
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -25,6 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments import serve
+from experiments.fresh_policy import fresh_policy
 from panovla_jax.policy import load_policy
 from sim import metrics
 from sim.env import Env
@@ -56,8 +61,18 @@ def load(checkpoint: str, num_steps: int):
     return load_policy(checkpoint, serve.make_transforms_factory(checkpoint), num_steps=num_steps)
 
 
-def evaluate_checkpoint(
-    checkpoint: str,
+@functools.lru_cache(maxsize=16)
+def closed_loop(task: str, num_envs: int, setting: str, max_steps: int | None, image_size: int,
+                pano_height: int) -> ClosedLoop:  # fmt: skip
+    """One jitted env batch per task, setting and size: a sweep compiles the simulator once for
+    all the checkpoints it evaluates, not once per checkpoint."""
+    env = Env(task, num_envs=num_envs, setting=setting, max_steps=max_steps)
+    return ClosedLoop(env, image_size=image_size, pano_height=pano_height)
+
+
+def evaluate_policy(
+    policy,
+    label: str,
     task: str,
     *,
     trials: int,
@@ -70,19 +85,21 @@ def evaluate_checkpoint(
     video_envs: int = 0,
     progress: bool = True,
 ) -> dict:
-    policy = load(checkpoint, num_steps)
+    """Every trial of every setting of one task, for one policy (``label`` names it in the
+    results: its run directory, or ``random:<config>``)."""
     cfg = policy.config
     fn = policy_fn_for(policy)
     stage_names = get_task(task).stages
     per_setting, frames = {}, []
     timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
     for setting in settings:
-        env = Env(task, num_envs=min(envs, trials), setting=setting, max_steps=max_steps)
-        loop = ClosedLoop(env, image_size=cfg.image_size[0], pano_height=cfg.pano_size[0])
+        loop = closed_loop(task, min(envs, trials), setting, max_steps, cfg.image_size[0],
+                           cfg.pano_size[0])  # fmt: skip
+        env = loop.env
         completed = []
         batches = -(-trials // env.num_envs)
         for b in tqdm(
-            range(batches), desc=f"{Path(checkpoint).name} {task}/{setting}", disable=not progress
+            range(batches), desc=f"{Path(label).name} {task}/{setting}", disable=not progress
         ):
             rng = jax.random.fold_in(jax.random.key(seed), b)
             res = loop.run(
@@ -98,7 +115,7 @@ def evaluate_checkpoint(
         per_setting[setting] = metrics.evaluate(stages, stage_names)
     overall = _pool(per_setting, stage_names)
     return {
-        "checkpoint": str(checkpoint),
+        "checkpoint": str(label),
         "method": cfg.method,
         "task": task,
         "overall": overall,
@@ -202,18 +219,30 @@ def _settings_for(task_name: str, requested: list[str] | None) -> list[str]:
     return settings
 
 
+def _policies(args):
+    """(label, policy) for each checkpoint, or the one fresh-weight policy of --config."""
+    if args.config:
+        policy = fresh_policy(args.config, args.overrides, num_steps=args.num_steps)
+        yield f"random:{args.config}", policy
+        return
+    for ckpt in args.checkpoint:
+        yield ckpt, load(ckpt, args.num_steps)
+
+
 def run(args) -> list[dict]:
     """The sweep: every checkpoint × task × spatial setting."""
     plan = {task: _settings_for(task, args.setting) for task in args.task}  # check all first
+    policies = list(_policies(args))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
     for task, settings in plan.items():
         task_results = []
-        for ckpt in args.checkpoint:
+        for label, policy in policies:
             t0 = time.time()
-            r = evaluate_checkpoint(
-                ckpt,
+            r = evaluate_policy(
+                policy,
+                label,
                 task,
                 trials=args.trials,
                 settings=settings,
@@ -221,7 +250,6 @@ def run(args) -> list[dict]:
                 steps_per_chunk=args.steps_per_chunk,
                 max_steps=args.max_steps,
                 seed=args.seed,
-                num_steps=args.num_steps,
                 video_envs=args.video_envs,
             )
             r["wall_s"] = time.time() - t0
@@ -243,7 +271,10 @@ def run(args) -> list[dict]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", nargs="+", required=True, help="run directories")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", nargs="+", help="run directories")
+    src.add_argument("--config", help="a config with fresh random weights (throughput only)")
+    p.add_argument("overrides", nargs="*", help="config field=value overrides (with --config)")
     p.add_argument("--task", nargs="+", required=True, help="one or more tasks (a sweep)")
     p.add_argument("--trials", type=int, default=15, help="trials per spatial setting")
     p.add_argument("--setting", nargs="*", help="spatial settings (default: all of the task)")
@@ -255,7 +286,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/eval")
     args = p.parse_args(argv)
-    for ckpt in args.checkpoint:
+    if args.overrides and not args.config:
+        p.error("overrides apply to --config only")
+    for ckpt in args.checkpoint or ():
         if not Path(ckpt).exists():
             print(f"error: no checkpoint directory {ckpt}", file=sys.stderr)
             return 2

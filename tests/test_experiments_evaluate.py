@@ -56,3 +56,26 @@ def test_evaluate_rejects_unknown_setting_and_missing_checkpoint(tiny_run, tmp_p
     err = capsys.readouterr().err
     assert "behind" in err and "front" in err
     assert not Path(tmp_path / "o" / "results.json").exists()
+
+
+@pytest.mark.timeout(400)
+def test_evaluate_a_config_with_fresh_weights_reports_the_time_split(tmp_path):
+    out = tmp_path / "eval"
+    # The env batch of the checkpoint test above: its compiled simulator is reused.
+    flags = "--task move_pen --setting left --trials 2 --envs 2 --max-steps 12"
+    flags += " --steps-per-chunk 6 --video-envs 0"
+    assert evaluate.main(["--config", "debug", "--out", str(out), *flags.split()]) == 0
+    (r,) = json.loads((out / "results.json").read_text())
+    assert r["checkpoint"] == "random:debug" and r["method"] == "panovla"
+    t = r["timing"]
+    assert t["env_steps"] == 2 * 12 and t["policy_s"] > 0 and t["sim_s"] > 0
+    busy = t["policy_s"] + t["sim_s"] + t["render_s"]
+    assert t["env_steps_per_s"] == pytest.approx(2 * 12 / busy)
+
+
+def test_evaluate_config_errors_are_messages(tmp_path, capsys):
+    argv = ["--task", "move_pen", "--out", str(tmp_path / "o")]
+    assert evaluate.main(["--config", "debug", "model.nope=1", *argv]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert evaluate.main(["--config", "no_such_config", *argv]) == 2
+    assert "no_such_config" in capsys.readouterr().err
