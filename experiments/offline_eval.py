@@ -1,0 +1,188 @@
+"""Offline evaluation on held-out episodes: how far each policy's chunks are from the expert's.
+
+`python -m experiments.offline_eval --checkpoint DIR [DIR ...] --data HELDOUT [--stride 4]
+    [--out DIR]`
+
+Closed-loop success needs a policy good enough to finish stages; this asks a narrower question
+that a small, briefly trained policy can already answer: given the recorded observation at frame
+t, does the predicted chunk match what the expert did next? Every `--stride`-th frame of every
+held-out episode is sent through the policy (its own transforms, as in serving), and the
+absolute 17-D chunk is compared with the episode's recorded actions t .. t+H-1 (cut at the
+episode end):
+
+- ``arm_rmse`` (rad) over the 12 arm joint targets, ``gripper_acc`` over the binary grippers,
+  ``base_rmse`` over (v_x, v_y, ω) in their units;
+- ``turn_agreement``: over query frames before the first stage is reached (the search and
+  approach phase) where the expert's mean ω over the chunk exceeds ``--turn-threshold`` rad/s,
+  the fraction whose predicted mean ω has the same sign. When the target starts outside the
+  front view, a policy without the panorama can only guess which way to turn.
+
+Each figure is reported per spatial setting and pooled; writes ``offline.json`` and
+``offline.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from data_pipeline import Dataset
+from data_pipeline.manifest import DatasetError
+from experiments import serve
+from panovla_jax import embodiment
+from panovla_jax.policy import load_policy
+
+LAYOUT = embodiment.ACTION
+OMEGA = LAYOUT.index("base_omega")
+
+
+def queries(ds: Dataset, stride: int):
+    """(episode entry, frame index in the episode) of every query frame."""
+    for entry in ds.episodes:
+        for t in range(0, entry["length"], stride):
+            yield entry, t
+
+
+def observation(frame: dict, instruction: str) -> dict:
+    return {
+        "images": {c: frame["images"][c] for c in embodiment.LOCAL_CAMERAS},
+        "pano": frame["pano"],
+        "state": frame["state"],
+        "prompt": instruction,
+    }
+
+
+def compare(pred: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
+    """pred [H, 17] and truth [h <= H, 17] (absolute) → per-query sums over the h steps."""
+    p = pred[: len(truth)]
+    arm, grip, base = LAYOUT.arm, LAYOUT.gripper, LAYOUT.base
+    return {
+        "arm_se": float(((p[:, arm] - truth[:, arm]) ** 2).sum()),
+        "arm_n": p[:, arm].size,
+        "grip_ok": float(((p[:, grip] > 0.5) == (truth[:, grip] > 0.5)).sum()),
+        "grip_n": p[:, grip].size,
+        "base_se": float(((p[:, base] - truth[:, base]) ** 2).sum()),
+        "base_n": p[:, base].size,
+        "omega_pred": float(p[:, OMEGA].mean()),
+        "omega_true": float(truth[:, OMEGA].mean()),
+    }
+
+
+def summarise(rows: list[dict], threshold: float) -> dict:
+    """Pooled figures of a list of per-query comparisons."""
+
+    def ratio(num: str, den: str) -> float:
+        d = sum(r[den] for r in rows)
+        return sum(r[num] for r in rows) / d if d else float("nan")
+
+    turns = [r for r in rows if r["searching"] and abs(r["omega_true"]) > threshold]
+    agree = sum(np.sign(r["omega_pred"]) == np.sign(r["omega_true"]) for r in turns)
+    return {
+        "queries": len(rows),
+        "arm_rmse": float(np.sqrt(ratio("arm_se", "arm_n"))),
+        "gripper_acc": ratio("grip_ok", "grip_n"),
+        "base_rmse": float(np.sqrt(ratio("base_se", "base_n"))),
+        "turn_queries": len(turns),
+        "turn_agreement": agree / len(turns) if turns else float("nan"),
+    }
+
+
+def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold: float,
+                        batch: int, progress: bool = True) -> dict:  # fmt: skip
+    policy = load_policy(checkpoint, serve.make_transforms_factory(checkpoint))
+    horizon = policy.config.action_horizon
+    plan = list(queries(ds, stride))
+    actions = ds.lowdim()["action"]  # every frame's recorded action, [n, 17]
+    rows = []
+    for lo in tqdm(range(0, len(plan), batch), desc=Path(checkpoint).name, disable=not progress):
+        chunk = plan[lo : lo + batch]
+        frames = [ds.frame(e["start"] + t) for e, t in chunk]
+        obs = [observation(f, e["instruction"]) for f, (e, _) in zip(frames, chunk)]
+        preds = policy.infer_batch(obs)["actions"]
+        for (entry, t), pred in zip(chunk, preds):
+            end = min(entry["length"], t + horizon)
+            truth = actions[entry["start"] + t : entry["start"] + end]
+            row = compare(np.asarray(pred), truth)
+            row["setting"] = entry["spatial_setting"]
+            first = entry["stage_frames"][0]  # -1: the first stage was never reached
+            row["searching"] = first < 0 or t < first
+            rows.append(row)
+    settings = sorted({r["setting"] for r in rows})
+    return {
+        "checkpoint": str(checkpoint),
+        "method": policy.config.method,
+        "overall": summarise(rows, threshold),
+        "settings": {
+            s: summarise([r for r in rows if r["setting"] == s], threshold) for s in settings
+        },  # fmt: skip
+    }
+
+
+def table(results: list[dict]) -> str:
+    lines = [
+        "| method | setting | queries | arm RMSE (rad) | gripper acc. | base RMSE "
+        "| turn agreement |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        for name, s in [*r["settings"].items(), ("all", r["overall"])]:
+            turn = (
+                f"{100 * s['turn_agreement']:.0f}% of {s['turn_queries']}"
+                if s["turn_queries"]
+                else "—"
+            )
+            lines.append(
+                f"| {r['method']} | {name} | {s['queries']} | {s['arm_rmse']:.3f} | "
+                f"{100 * s['gripper_acc']:.1f}% | {s['base_rmse']:.3f} | {turn} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", nargs="+", required=True, help="run directories")
+    p.add_argument("--data", required=True, help="held-out dataset root (experiments.collect)")
+    p.add_argument("--stride", type=int, default=4, help="query every k-th frame")
+    p.add_argument("--turn-threshold", type=float, default=0.2, help="rad/s of expert ω")
+    p.add_argument("--batch", type=int, default=32, help="queries per policy call")
+    p.add_argument("--out", default="runs/offline_eval")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.stride < 1 or args.batch < 1:
+        p.error("--stride and --batch must be >= 1")
+    for ckpt in args.checkpoint:
+        if not Path(ckpt).exists():
+            print(f"error: no checkpoint directory {ckpt}", file=sys.stderr)
+            return 2
+    try:
+        ds = Dataset(args.data)
+        results = [
+            evaluate_checkpoint(
+                c,
+                ds,
+                stride=args.stride,
+                threshold=args.turn_threshold,
+                batch=args.batch,
+                progress=not args.no_progress,
+            )  # fmt: skip
+            for c in args.checkpoint
+        ]
+    except (DatasetError, ValueError, FileNotFoundError, KeyError, serve.ServeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "offline.json").write_text(json.dumps(results, indent=2))
+    (out / "offline.md").write_text(table(results) + "\n")
+    print(table(results))
+    print(f"wrote {out}/offline.json and offline.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

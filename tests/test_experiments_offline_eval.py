@@ -1,0 +1,80 @@
+"""`experiments.offline_eval`: chunk errors against recorded actions, and the turn agreement."""
+
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import serving_support as support  # noqa: E402
+
+from data_pipeline import DatasetWriter  # noqa: E402
+from data_pipeline.synthetic import synthetic_episode  # noqa: E402
+from experiments import offline_eval  # noqa: E402
+from panovla_jax import embodiment  # noqa: E402
+
+OMEGA = embodiment.ACTION.index("base_omega")
+
+
+def _chunk(rng, h, omega):
+    a = rng.uniform(-1, 1, (h, embodiment.ACTION_DIM)).astype(np.float32)
+    a[:, embodiment.ACTION.gripper] = rng.integers(0, 2, (h, 2))
+    a[:, OMEGA] = omega
+    return a
+
+
+def test_a_perfect_chunk_has_no_error_and_the_horizon_is_cut_at_the_episode_end():
+    rng = np.random.default_rng(0)
+    truth = _chunk(rng, 5, 1.0)
+    pred = np.concatenate([truth, _chunk(rng, 3, -9.0)])  # the 3 steps past the end are ignored
+    row = offline_eval.compare(pred, truth)
+    assert row["arm_se"] == 0 and row["base_se"] == 0 and row["grip_ok"] == row["grip_n"] == 10
+    assert row["arm_n"] == 5 * 12 and row["omega_pred"] == row["omega_true"] == 1.0
+    worse = pred.copy()
+    worse[:5, embodiment.ACTION.arm] += 0.1
+    assert offline_eval.compare(worse, truth)["arm_se"] == pytest.approx(5 * 12 * 0.01, rel=1e-4)
+
+
+def test_turn_agreement_counts_only_search_frames_with_a_clear_turn():
+    rng = np.random.default_rng(1)
+    rows = []
+    for omega_true, omega_pred, searching in [
+        (1.0, 0.3, True),  # agrees
+        (-1.0, 0.5, True),  # disagrees
+        (0.05, -1.0, True),  # below the threshold: not counted
+        (1.0, -1.0, False),  # after the first stage: not counted
+    ]:
+        truth = _chunk(rng, 4, omega_true)
+        row = offline_eval.compare(_chunk(rng, 4, omega_pred), truth)
+        row["searching"] = searching
+        rows.append(row)
+    s = offline_eval.summarise(rows, threshold=0.2)
+    assert s["queries"] == 4 and s["turn_queries"] == 2 and s["turn_agreement"] == 0.5
+
+
+def test_offline_eval_on_held_out_episodes_writes_per_setting_tables(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    data = tmp_path / "heldout"
+    lengths = (11, 7)
+    with DatasetWriter(data) as w:
+        for n in lengths:
+            w.add_episode(synthetic_episode(rng, num_frames=n, image_size=(36, 28), pano_height=20))
+    cfg = support.train_config(tokenizer=support.make_tokenizer(tmp_path))
+    run = support.write_checkpoint(
+        tmp_path / "run", cfg, support.random_params(cfg.model), support.norm_stats()
+    )
+    out = tmp_path / "offline"
+    argv = ["--checkpoint", str(run), "--data", str(data), "--stride", "3", "--out", str(out)]
+    assert offline_eval.main([*argv, "--no-progress"]) == 0
+    (r,) = json.loads((out / "offline.json").read_text())
+    assert r["method"] == "panovla"
+    assert r["overall"]["queries"] == sum(-(-n // 3) for n in lengths)
+    assert sum(s["queries"] for s in r["settings"].values()) == r["overall"]["queries"]
+    o = r["overall"]
+    assert o["arm_rmse"] > 0 and 0 <= o["gripper_acc"] <= 1 and o["base_rmse"] > 0
+    table = (out / "offline.md").read_text()
+    assert "| panovla | all |" in table and table == capsys.readouterr().out.split("wrote")[0]
+    assert offline_eval.main(["--checkpoint", str(run), "--data", str(tmp_path / "nope")]) == 2
+    assert "nope" in capsys.readouterr().err
