@@ -18,11 +18,12 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
 FUSED="model.attn_impl=cudnn,model.vision_attn_impl=cudnn"
 LOOPED="model.inference_unroll=false"
+PER_STEP_ADARMS="model.precompute_adarms=false"
 run() { echo "### $*"; python3 -m experiments.bench_model "$@"; }
 
 # Target 1 (action latency, batch 1, 10 flow steps) and the issue-2 sample figure.
 run --config panovla --modes sample --out "$R/panovla_sample.json" \
-  --variants "fused:$FUSED;unrolled:;looped:$LOOPED"
+  --variants "fused:$FUSED;default:;per_step_adarms:$PER_STEP_ADARMS;looped:$LOOPED"
 # Target 3 (the paper's recipe, batch 64) and the issue-2 train-step figure.
 run --config panovla --batch 64 --steps 3 --modes step --out "$R/panovla_step.json" \
   --profile "$R/trace_panovla" --variants "fused:$FUSED;base:"

@@ -1,5 +1,6 @@
 """Fast paths compute the reference function: fused-attention mask handling, the xla attention
-kernel (Gemma and SigLIP), the unrolled sampler and remat policies, on tiny float32 models.
+kernel (Gemma and SigLIP), the unrolled sampler, precomputed adaRMS modulations and remat
+policies, on tiny float32 models.
 
 cuDNN's kernel does not run on a CPU; what this project adds around it (the mask it is given)
 is checked here, and the kernel itself against the reference by `experiments.bench_attention`
@@ -132,7 +133,9 @@ def _noisy_params(params):
     )
 
 
-REFERENCE = dataclasses.replace(configs.TINY_MODEL, remat=False, inference_unroll=False)
+REFERENCE = dataclasses.replace(
+    configs.TINY_MODEL, remat=False, inference_unroll=False, precompute_adarms=False
+)
 FAST_VARIANTS = {
     # Everything the GPU benchmark's fast variant changes, at once (cuDNN stands in as xla).
     "fast paths": dict(
@@ -141,6 +144,7 @@ FAST_VARIANTS = {
         inference_unroll=True,
         remat=True,
         remat_policy="dots_with_no_batch_dims_saveable",
+        precompute_adarms=True,
     ),
     # The training default: every layer rematerialised.
     "remat saving nothing": dict(remat=True, remat_policy="nothing_saveable"),
@@ -191,3 +195,29 @@ def test_scan_unroll_is_validated():
     cfg = gemma.get_config("tiny_vlm")
     with pytest.raises(ValueError, match="scan_unroll"):
         gemma.Module(configs=[cfg], adarms=[False], scan_unroll=0)
+
+
+def test_modulations_need_an_adaptive_expert_and_replace_the_condition():
+    cfgs = [gemma.get_config("tiny_vlm"), gemma.get_config("tiny_action")]
+    module = gemma.Module(configs=cfgs, adarms=[False, True], embed_dtype="float32", remat=False)
+    params = _noisy_params(
+        module.init(jax.random.key(0), method=gemma.Module.init_all_experts)["params"]
+    )
+    cond = jax.random.normal(jax.random.key(1), (3, 2, cfgs[1].width))  # [n steps, b, c]
+    mods = module.apply({"params": params}, 1, cond, method=gemma.Module.modulations)
+    depth, m = cfgs[1].depth, 3 * cfgs[1].width
+    assert mods["pre_attention_norm"].shape == mods["pre_ffw_norm"].shape == (depth, 3, 2, m)
+    assert mods["final_norm"].shape == (3, 2, m)
+    x = jax.random.normal(jax.random.key(2), (2, 4, cfgs[1].width))
+    positions = jnp.broadcast_to(jnp.arange(4), (2, 4))
+    mask = jnp.ones((2, 4, 4), bool)
+    ref, _ = module.apply({"params": params}, [None, x], positions, mask, [None, cond[1]])
+    step = {k: (v[1] if k == "final_norm" else v[:, 1]) for k, v in mods.items()}
+    out, _ = module.apply(
+        {"params": params}, [None, x], positions, mask, [None, None], modulations=[None, step]
+    )
+    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="no adaptive norms"):
+        module.apply({"params": params}, 0, cond, method=gemma.Module.modulations)
+    with pytest.raises(ValueError, match="no adarms_cond or modulations"):
+        module.apply({"params": params}, [None, x], positions, mask, [None, None])

@@ -20,6 +20,8 @@ Einsum axis letters used in this module:
     f  MLP hidden dim of one expert
     l  layers (the leading axis of scanned parameters and of the KV cache)
     j  which of the key/value pair (2) in the stacked kv projection
+    c  width of an adaRMS condition vector
+    m  adaRMS modulation (scale, shift, gate concatenated: 3 * d)
 """
 
 from __future__ import annotations
@@ -36,6 +38,10 @@ import jax.numpy as jnp
 Array = jax.Array
 # Per layer post-RoPE keys and values, stacked over layers: ([l, b, s, k, h], [l, b, s, k, h]).
 KVCache = tuple[Array, Array]
+# One adaRMS expert's modulations, computed ahead from its condition (`Module.modulations`):
+# {"pre_attention_norm": [l, ..., m], "pre_ffw_norm": [l, ..., m], "final_norm": [..., m]}.
+Modulations = dict[str, Array]
+_ADARMS_NORMS = ("pre_attention_norm", "pre_ffw_norm")
 
 PALIGEMMA_VOCAB_SIZE = 257_152
 ROPE_MAX_WAVELENGTH = 10_000
@@ -250,19 +256,27 @@ class RMSNorm(nn.Module):
     """RMSNorm with a (1 + scale) gain, or adaptive: (scale, shift, gate) from a condition."""
 
     @nn.compact
-    def __call__(self, x: Array, cond: Array | None) -> tuple[Array, Array | None]:
-        """x: [b, t, d], cond: [b, c] or None -> (normed [b, t, d], gate [b, 1, d] or None)."""
+    def __call__(
+        self, x: Array, cond: Array | None, modulation: Array | None = None
+    ) -> tuple[Array, Array | None]:
+        """x: [b, t, d], cond: [b, c] or None -> (normed [b, t, d], gate [b, 1, d] or None).
+
+        modulation: [b, m], this norm's Dense applied to cond ahead of time (the sampler's ten
+        flow steps share one batched product); given, it is used and cond is not.
+        """
         width = x.shape[-1]
         x32 = x.astype(jnp.float32)
         var = jnp.mean(jnp.square(x32), axis=-1, keepdims=True)
         normed = x32 * jax.lax.rsqrt(var + _RMS_EPS)
-        if cond is None:
+        if cond is None and modulation is None:
             scale = self.param("scale", nn.initializers.zeros_init(), (width,))
             return (normed * (1 + scale)).astype(x.dtype), None
-        # Zero-initialised, so an adaptive norm starts as a plain norm with a closed gate.
-        modulation = nn.Dense(3 * width, kernel_init=nn.initializers.zeros_init(), dtype=x.dtype)(
-            cond.astype(x.dtype)
-        )
+        if modulation is None:
+            # Zero-initialised, so an adaptive norm starts as a plain norm with a closed gate.
+            modulation = nn.Dense(
+                3 * width, kernel_init=nn.initializers.zeros_init(), dtype=x.dtype
+            )(cond.astype(x.dtype))
+        modulation = modulation.astype(x.dtype)
         scale, shift, gate = jnp.split(modulation[:, None, :], 3, axis=-1)  # each [b, 1, d]
         return (normed * (1 + scale) + shift).astype(x.dtype), gate
 
@@ -371,13 +385,23 @@ class Block(nn.Module):
         positions: Array,
         mask: Array,
         adarms_cond: Sequence[Array | None],
+        modulations: Sequence[Modulations | None],
     ) -> tuple[list[Array | None], tuple[Array, Array]]:
-        """xs: per expert [b, t_i, d_i] or None -> (new xs, this layer's (k, v) [b, s, k, h])."""
+        """xs: per expert [b, t_i, d_i] or None -> (new xs, this layer's (k, v) [b, s, k, h]).
+
+        modulations: per expert this layer's precomputed adaRMS modulations ([b, m] per norm)
+        or None."""
+
+        def mod(i: int, norm: str) -> Array | None:
+            return None if modulations[i] is None else modulations[i][norm]
+
         normed, gates = [], []
         for i, x in enumerate(xs):
             y, gate = (None, None)
             if x is not None:
-                y, gate = RMSNorm(name=_suffixed("pre_attention_norm", i))(x, adarms_cond[i])
+                y, gate = RMSNorm(name=_suffixed("pre_attention_norm", i))(
+                    x, adarms_cond[i], mod(i, "pre_attention_norm")
+                )
             normed.append(y)
             gates.append(gate)
         attn_out, kv = Attention(self.configs, self.attn_impl, name="attn")(
@@ -389,7 +413,9 @@ class Block(nn.Module):
         for i, (x, config) in enumerate(zip(xs, self.configs)):
             y, gate = (None, None)
             if x is not None:
-                y, gate = RMSNorm(name=_suffixed("pre_ffw_norm", i))(x, adarms_cond[i])
+                y, gate = RMSNorm(name=_suffixed("pre_ffw_norm", i))(
+                    x, adarms_cond[i], mod(i, "pre_ffw_norm")
+                )
                 y = FeedForward(config.width, config.mlp_dim, name=_suffixed("mlp", i))(y)
             mlp_out.append(y)
             gates.append(gate)
@@ -465,7 +491,7 @@ class Module(nn.Module):
             block,
             variable_axes={"params": 0},
             split_rngs={"params": True},
-            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
+            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, 0),
             length=self.configs[0].depth,
             unroll=self.scan_unroll,
         )(configs=tuple(self.configs), attn_impl=self.attn_impl)
@@ -484,6 +510,7 @@ class Module(nn.Module):
         mask: Array,
         adarms_cond: Sequence[Array | None] | None = None,
         kv_cache: KVCache | None = None,
+        modulations: Sequence[Modulations | None] | None = None,
     ) -> tuple[list[Array | None], KVCache]:
         """One pass over the present experts' tokens.
 
@@ -493,18 +520,51 @@ class Module(nn.Module):
         mask: [b, t, s] bool, s = cached tokens + t; key axis = cached tokens, then this pass's.
         adarms_cond: per expert [b, c] condition (required exactly for present adaRMS experts).
         kv_cache: an earlier pass's cache, ([l, b, s_cache, k, h], [l, b, s_cache, k, h]).
+        modulations: per expert `modulations` of its adaRMS condition ([l, b, m] per layer
+            norm, [b, m] for the final norm) or None; where given, they replace the condition.
 
         Returns per-expert outputs after that expert's final norm ([b, t_i, width_i], None where
         absent) and the cache of this pass: the earlier cache followed by this pass's post-RoPE
         K/V, ([l, b, s, k, h], [l, b, s, k, h]).
         """
-        embedded, adarms_cond = self._check_inputs(embedded, positions, mask, adarms_cond, kv_cache)
-        xs, kv_cache = self.layers(embedded, kv_cache, positions, mask, adarms_cond)
+        if modulations is None:
+            modulations = [None] * len(self.configs)
+        embedded, adarms_cond = self._check_inputs(
+            embedded, positions, mask, adarms_cond, kv_cache, modulations
+        )
+        per_layer = [None if m is None else {k: m[k] for k in _ADARMS_NORMS} for m in modulations]
+        xs, kv_cache = self.layers(embedded, kv_cache, positions, mask, adarms_cond, per_layer)
         outs = [
-            None if x is None else norm(x, cond)[0]
-            for norm, x, cond in zip(self.final_norms, xs, adarms_cond)
+            None if x is None else norm(x, cond, None if m is None else m["final_norm"])[0]
+            for norm, x, cond, m in zip(self.final_norms, xs, adarms_cond, modulations)
         ]
         return outs, kv_cache
+
+    def modulations(self, expert: int, cond: Array) -> Modulations:
+        """Every adaRMS modulation of one expert for conditions cond [..., c] at once:
+        {"pre_attention_norm": [l, ..., m], "pre_ffw_norm": [l, ..., m], "final_norm": [..., m]}.
+
+        The same products as the norms' own Dense layers, batched over the leading axes: the
+        sampler computes all flow steps' modulations in one product per norm instead of a
+        matrix-vector product per layer and step.
+        """
+        if not self.adarms[expert]:
+            raise ValueError(f"expert {expert} has no adaptive norms")
+        params = self.variables["params"]
+        dtype = jnp.dtype(self.embed_dtype)
+        cond = cond.astype(dtype)
+
+        def dense(p: dict, stacked: bool) -> Array:
+            kernel, bias = p["Dense_0"]["kernel"].astype(dtype), p["Dense_0"]["bias"].astype(dtype)
+            if not stacked:
+                return jnp.einsum("...c,cm->...m", cond, kernel) + bias
+            out = jnp.einsum("...c,lcm->l...m", cond, kernel)
+            return out + bias.reshape(bias.shape[0], *([1] * (out.ndim - 2)), bias.shape[1])
+
+        layers = params["layers"]
+        out = {k: dense(layers[_suffixed(k, expert)], True) for k in _ADARMS_NORMS}
+        out["final_norm"] = dense(params[_suffixed("final_norm", expert)], False)
+        return out
 
     def init_all_experts(self, batch_size: int = 1) -> None:
         """Touch every parameter once (for `init`): embedder, all experts, their final norms.
@@ -524,7 +584,7 @@ class Module(nn.Module):
             ],
         )
 
-    def _check_inputs(self, embedded, positions, mask, adarms_cond, kv_cache):
+    def _check_inputs(self, embedded, positions, mask, adarms_cond, kv_cache, modulations):
         if len(embedded) != len(self.configs):
             raise ValueError(
                 f"embedded has {len(embedded)} entries but there are {len(self.configs)} experts"
@@ -546,10 +606,16 @@ class Module(nn.Module):
                 raise ValueError(
                     f"expert {i}: embedded has shape {x.shape}, expected [{batch}, t, {width}]"
                 )
-            if self.adarms[i] and adarms_cond[i] is None:
-                raise ValueError(f"expert {i} uses adaRMS but got no adarms_cond")
-            if not self.adarms[i] and adarms_cond[i] is not None:
-                raise ValueError(f"expert {i} does not use adaRMS but got an adarms_cond")
+            if len(modulations) != len(self.configs):
+                raise ValueError(
+                    f"modulations has {len(modulations)} entries but there are "
+                    f"{len(self.configs)} experts"
+                )
+            if self.adarms[i] and adarms_cond[i] is None and modulations[i] is None:
+                raise ValueError(f"expert {i} uses adaRMS but got no adarms_cond or modulations")
+            given = adarms_cond[i] is not None or modulations[i] is not None
+            if not self.adarms[i] and given:
+                raise ValueError(f"expert {i} does not use adaRMS but got a condition")
         t = sum(embedded[i].shape[1] for i in present)
         cached = 0 if kv_cache is None else kv_cache[0].shape[2]
         if positions.shape != (batch, t):

@@ -65,6 +65,10 @@ class ModelConfig:
     # Sampling runs the Gemma layer stack as straight-line code instead of a loop over layers:
     # static weight slices instead of per-layer copies; training passes always loop.
     inference_unroll: bool = True
+    # Sampling computes the action expert's time conditioning and adaRMS modulations of all
+    # flow steps before the loop (they depend on t alone): one batched product per norm
+    # instead of a matrix-vector product per layer and step.
+    precompute_adarms: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -243,21 +247,32 @@ class PanoVLA(nn.Module):
         ar_mask = jnp.arange(n) == 0
         return tokens, input_mask, ar_mask
 
+    def embed_suffix_tokens(self, noisy_actions: jax.Array):
+        """x_t [b, H, A] → tokens [b, H, d_act], input_mask [b, H], ar_mask [H]."""
+        tokens = self.action_in_proj(noisy_actions)
+        b, h = noisy_actions.shape[:2]
+        return tokens, jnp.ones((b, h), bool), jnp.arange(h) == 0
+
     def embed_suffix(self, noisy_actions: jax.Array, time: jax.Array):
         """x_t [b, H, A], t [b] → tokens [b, H, d_act], input_mask, ar_mask [H], cond [b, d_act]."""
+        tokens, input_mask, ar_mask = self.embed_suffix_tokens(noisy_actions)
+        return tokens, input_mask, ar_mask, self.time_condition(time)
+
+    def time_condition(self, time: jax.Array) -> jax.Array:
+        """Flow times [n] → the action expert's adaRMS condition [n, d_act]."""
         width = self.config.expert_configs()[1].width
-        tokens = self.action_in_proj(noisy_actions)
         cond = posemb_sincos(time, width, min_period=4e-3, max_period=4.0)
         cond = nn.swish(self.time_mlp_in(cond))
-        cond = nn.swish(self.time_mlp_out(cond))
-        b, h = noisy_actions.shape[:2]
-        input_mask = jnp.ones((b, h), bool)
-        ar_mask = jnp.arange(h) == 0
-        return tokens, input_mask, ar_mask, cond
+        return nn.swish(self.time_mlp_out(cond))
 
-    def llm(self, embedded, positions, mask, adarms_cond, kv_cache=None):
+    def llm(self, embedded, positions, mask, adarms_cond, kv_cache=None, modulations=None):
         return self.PaliGemma.llm(
-            embedded, positions, mask, adarms_cond=adarms_cond, kv_cache=kv_cache
+            embedded,
+            positions,
+            mask,
+            adarms_cond=adarms_cond,
+            kv_cache=kv_cache,
+            modulations=modulations,
         )
 
     def project_actions(self, suffix_out: jax.Array) -> jax.Array:
@@ -380,13 +395,33 @@ class PanoVLAModel:
 
         return nn.apply(run, module)(variables)
 
-    def denoise_step(self, params, kv_cache, context_mask, x_t, time):
-        """Velocity [b, H, A] at x_t, t [b], running the action expert alone on the cache."""
+    def flow_modulations(self, params: dict, times: jax.Array, batch_size: int):
+        """The action expert's adaRMS modulations at flow times [n] for a batch of b:
+        {"pre_attention_norm": [l, n, b, m], "pre_ffw_norm": [l, n, b, m],
+        "final_norm": [n, b, m]} (gemma.Module.modulations)."""
+
+        def run(mdl: PanoVLA):
+            cond = mdl.time_condition(jnp.repeat(times, batch_size))  # [n * b, d_act]
+            cond = cond.reshape(times.shape[0], batch_size, -1)
+            return mdl.PaliGemma.llm.modulations(1, cond)
+
+        return nn.apply(run, self.inference_module)({"params": params})
+
+    def denoise_step(self, params, kv_cache, context_mask, x_t, time, modulations=None):
+        """Velocity [b, H, A] at x_t, t [b], running the action expert alone on the cache.
+
+        modulations: the action expert's modulations at this t ([l, b, m] per layer norm,
+        [b, m] final; a step of `flow_modulations`), or None to compute them from t here.
+        """
         dtype = jnp.dtype(self.config.dtype)
         n_experts = 2 + self.config.uses_pano_expert
 
         def run(mdl: PanoVLA):
-            suffix, suffix_mask, suffix_ar, cond = mdl.embed_suffix(x_t, time)
+            if modulations is None:
+                suffix, suffix_mask, suffix_ar, cond = mdl.embed_suffix(x_t, time)
+            else:  # the condition is folded into the modulations
+                suffix, suffix_mask, suffix_ar = mdl.embed_suffix_tokens(x_t)
+                cond = None
             h = suffix.shape[1]
             # Suffix tokens see every real context token and their own block.
             full_mask = jnp.concatenate([context_mask, suffix_mask], axis=1)
@@ -397,7 +432,8 @@ class PanoVLAModel:
             positions = gemma.positions_from_mask(full_mask)[:, -h:]
             experts = [None, suffix.astype(dtype)] + [None] * (n_experts - 2)
             conds = [None, cond] + [None] * (n_experts - 2)
-            outputs, _ = mdl.llm(experts, positions, mask, conds, kv_cache)
+            mods = [None, modulations] + [None] * (n_experts - 2)
+            outputs, _ = mdl.llm(experts, positions, mask, conds, kv_cache, mods)
             return mdl.project_actions(outputs[1])
 
         return nn.apply(run, self.inference_module)({"params": params})
@@ -411,10 +447,16 @@ class PanoVLAModel:
         kv_cache, context_mask = self.encode_context(params, observation)
         x = jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
         dt = -1.0 / num_steps
+        mods = None
+        if cfg.precompute_adarms:
+            mods = self.flow_modulations(params, 1.0 + jnp.arange(num_steps) * dt, b)
 
         def body(i, x):
             time = jnp.full((b,), 1.0 + i * dt)
-            v = self.denoise_step(params, kv_cache, context_mask, x, time)
+            step_mods = None
+            if mods is not None:
+                step_mods = {k: (m[i] if k == "final_norm" else m[:, i]) for k, m in mods.items()}
+            v = self.denoise_step(params, kv_cache, context_mask, x, time, step_mods)
             return x + dt * self._pin_padding(v, x, time)
 
         return jax.lax.fori_loop(0, num_steps, body, x)
