@@ -14,8 +14,10 @@ episode end):
   ``base_rmse`` over (v_x, v_y, ω) in their units;
 - ``turn_agreement``: over query frames before the first stage is reached (the search and
   approach phase) where the expert's mean ω over the chunk exceeds ``--turn-threshold`` rad/s,
-  the fraction whose predicted mean ω has the same sign. When the target starts outside the
-  front view, a policy without the panorama can only guess which way to turn.
+  the fraction whose predicted mean ω has the same sign; ``first_turn_agreement`` the same at
+  frame 0 alone. Once the robot has turned, its state (θ since the start) gives the direction
+  away; at frame 0, with the target outside the front view, a policy without the panorama can
+  only guess which way to turn.
 
 Each figure is reported per spatial setting and pooled; writes ``offline.json`` and
 ``offline.md``.
@@ -80,15 +82,21 @@ def summarise(rows: list[dict], threshold: float) -> dict:
         d = sum(r[den] for r in rows)
         return sum(r[num] for r in rows) / d if d else float("nan")
 
+    def agreement(selected: list[dict]) -> float:
+        agree = sum(np.sign(r["omega_pred"]) == np.sign(r["omega_true"]) for r in selected)
+        return agree / len(selected) if selected else float("nan")
+
     turns = [r for r in rows if r["searching"] and abs(r["omega_true"]) > threshold]
-    agree = sum(np.sign(r["omega_pred"]) == np.sign(r["omega_true"]) for r in turns)
+    first = [r for r in turns if r["frame"] == 0]
     return {
         "queries": len(rows),
         "arm_rmse": float(np.sqrt(ratio("arm_se", "arm_n"))),
         "gripper_acc": ratio("grip_ok", "grip_n"),
         "base_rmse": float(np.sqrt(ratio("base_se", "base_n"))),
         "turn_queries": len(turns),
-        "turn_agreement": agree / len(turns) if turns else float("nan"),
+        "turn_agreement": agreement(turns),
+        "first_turn_queries": len(first),
+        "first_turn_agreement": agreement(first),
     }
 
 
@@ -109,6 +117,7 @@ def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold:
             truth = actions[entry["start"] + t : entry["start"] + end]
             row = compare(np.asarray(pred), truth)
             row["setting"] = entry["spatial_setting"]
+            row["frame"] = t
             first = entry["stage_frames"][0]  # -1: the first stage was never reached
             row["searching"] = first < 0 or t < first
             rows.append(row)
@@ -123,22 +132,23 @@ def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold:
     }
 
 
+def _share(fraction: float, n: int) -> str:
+    return f"{100 * fraction:.0f}% of {n}" if n else "—"
+
+
 def table(results: list[dict]) -> str:
     lines = [
         "| method | setting | queries | arm RMSE (rad) | gripper acc. | base RMSE "
-        "| turn agreement |",
-        "|---|---|---|---|---|---|---|",
+        "| turn agreement | at frame 0 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         for name, s in [*r["settings"].items(), ("all", r["overall"])]:
-            turn = (
-                f"{100 * s['turn_agreement']:.0f}% of {s['turn_queries']}"
-                if s["turn_queries"]
-                else "—"
-            )
+            turn = _share(s["turn_agreement"], s["turn_queries"])
+            first = _share(s["first_turn_agreement"], s["first_turn_queries"])
             lines.append(
                 f"| {r['method']} | {name} | {s['queries']} | {s['arm_rmse']:.3f} | "
-                f"{100 * s['gripper_acc']:.1f}% | {s['base_rmse']:.3f} | {turn} |"
+                f"{100 * s['gripper_acc']:.1f}% | {s['base_rmse']:.3f} | {turn} | {first} |"
             )
     return "\n".join(lines)
 

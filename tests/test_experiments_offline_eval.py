@@ -40,18 +40,19 @@ def test_a_perfect_chunk_has_no_error_and_the_horizon_is_cut_at_the_episode_end(
 def test_turn_agreement_counts_only_search_frames_with_a_clear_turn():
     rng = np.random.default_rng(1)
     rows = []
-    for omega_true, omega_pred, searching in [
-        (1.0, 0.3, True),  # agrees
-        (-1.0, 0.5, True),  # disagrees
-        (0.05, -1.0, True),  # below the threshold: not counted
-        (1.0, -1.0, False),  # after the first stage: not counted
+    for omega_true, omega_pred, searching, frame in [
+        (1.0, 0.3, True, 0),  # agrees, at the first frame
+        (-1.0, 0.5, True, 4),  # disagrees
+        (0.05, -1.0, True, 0),  # below the threshold: not counted
+        (1.0, -1.0, False, 8),  # after the first stage: not counted
     ]:
         truth = _chunk(rng, 4, omega_true)
         row = offline_eval.compare(_chunk(rng, 4, omega_pred), truth)
-        row["searching"] = searching
+        row["searching"], row["frame"] = searching, frame
         rows.append(row)
     s = offline_eval.summarise(rows, threshold=0.2)
     assert s["queries"] == 4 and s["turn_queries"] == 2 and s["turn_agreement"] == 0.5
+    assert s["first_turn_queries"] == 1 and s["first_turn_agreement"] == 1.0
 
 
 def test_offline_eval_on_held_out_episodes_writes_per_setting_tables(tmp_path, capsys):
