@@ -15,11 +15,11 @@ PY=${PY:-.venv/bin/python}
 mkdir -p "$D"
 step() { echo "### $(date -u +%H:%M:%S) $*"; }
 
-step "collect $EPISODES training and 30 held-out episodes"
+step "collect $EPISODES training and 90 held-out episodes"
 $PY -m experiments.collect --task move_pen --episodes "$EPISODES" --out "$D/data" \
   --image-size 56 --pano-height 64 --seed 0
-$PY -m experiments.collect --task move_pen --episodes 30 --out "$D/heldout" \
-  --image-size 56 --pano-height 64 --seed 100000
+$PY -m experiments.collect --task move_pen --episodes 90 --out "$D/heldout" \
+  --image-size 56 --pano-height 64 --seed 200000
 $PY -c "from pathlib import Path; from experiments.demo import build_tokenizer; \
 build_tokenizer(Path('$D/data'))"
 $PY -m data_pipeline.stats "$D/data"
