@@ -81,7 +81,6 @@ def evaluate_policy(
     steps_per_chunk: int,
     max_steps: int | None,
     seed: int,
-    num_steps: int = 10,
     video_envs: int = 0,
     progress: bool = True,
 ) -> dict:

@@ -596,6 +596,11 @@ class Module(nn.Module):
                 f"adarms_cond has {len(adarms_cond)} entries but there are "
                 f"{len(self.configs)} experts"
             )
+        if len(modulations) != len(self.configs):
+            raise ValueError(
+                f"modulations has {len(modulations)} entries but there are "
+                f"{len(self.configs)} experts"
+            )
         present = [i for i, x in enumerate(embedded) if x is not None]
         if not present:
             raise ValueError("at least one expert must be present in a pass")
@@ -605,11 +610,6 @@ class Module(nn.Module):
             if x.ndim != 3 or x.shape[0] != batch or x.shape[2] != width:
                 raise ValueError(
                     f"expert {i}: embedded has shape {x.shape}, expected [{batch}, t, {width}]"
-                )
-            if len(modulations) != len(self.configs):
-                raise ValueError(
-                    f"modulations has {len(modulations)} entries but there are "
-                    f"{len(self.configs)} experts"
                 )
             if self.adarms[i] and adarms_cond[i] is None and modulations[i] is None:
                 raise ValueError(f"expert {i} uses adaRMS but got no adarms_cond or modulations")
