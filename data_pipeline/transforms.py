@@ -80,14 +80,24 @@ def load_norm_stats(path: str | os.PathLike) -> dict[str, NormStats]:
         ) from None
     except (KeyError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: not an openpi-style norm_stats.json ({e!r})") from None
+    return norm_stats_from_json(obj, where=str(path))
+
+
+def norm_stats_from_json(obj, *, where: str) -> dict[str, NormStats]:
+    """{"state": {...}, "actions": {...}} (optionally under "norm_stats"), 17-D each: the one
+    validator of norm stats, for files and checkpoint metas alike. ValueError names `where`."""
+    if isinstance(obj, dict) and "norm_stats" in obj:
+        obj = obj["norm_stats"]
+    if not isinstance(obj, dict):
+        raise ValueError(f"{where}: norm stats must be a map, got {type(obj).__name__}")
     out = {}
     for key, dim in (("state", embodiment.STATE_DIM), ("actions", embodiment.ACTION_DIM)):
         if key not in obj:
-            raise ValueError(f"{path}: no {key!r} entry")
-        out[key] = NormStats.from_json(obj[key], where=f"{path} [{key}]")
+            raise ValueError(f"{where}: no {key!r} entry")
+        out[key] = NormStats.from_json(obj[key], where=f"{where} [{key}]")
         if out[key].mean.shape != (dim,):
             raise ValueError(
-                f"{path} [{key}]: stats are {out[key].mean.shape[0]}-D, expected {dim}"
+                f"{where} [{key}]: stats are {out[key].mean.shape[0]}-D, expected {dim}"
             )
     return out
 

@@ -17,7 +17,8 @@ import json
 import sys
 from pathlib import Path
 
-from experiments import configs, evaluate, train
+from experiments import configs, evaluate, policies, train
+from sim.tasks import get_task
 
 ENCODER_METHODS = {"ours": "panovla", "siglip": "panovla_siglip"}
 
@@ -108,11 +109,11 @@ def main(argv=None) -> int:
         print(f"== cell {encoder} / {expert}", flush=True)
         train.run(cfg, progress=True)
         res = evaluate.evaluate_policy(
-            evaluate.load(cfg.run_dir, num_steps=10),
+            policies.load_policy(cfg.run_dir, num_steps=10),
             cfg.run_dir,
             args.task,
             trials=args.trials,
-            settings=list(evaluate.get_task(args.task).settings),
+            settings=list(get_task(args.task).settings),
             envs=args.envs,
             steps_per_chunk=8,
             max_steps=None,

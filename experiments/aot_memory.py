@@ -7,7 +7,7 @@ For every device count a fresh subprocess is started with
 `XLA_FLAGS=--xla_force_host_platform_device_count=N` (so the CPU backend shows N devices); it
 builds the trainer on a (data, fsdp) mesh, lowers `trainer.step_fn` with `jax.ShapeDtypeStruct`
 inputs that carry their shardings (the train state from `trainer.abstract_state()` and
-`trainer.state_shardings`, the batch from the shapes of `bench_model._fake_batch` with
+`trainer.state_shardings`, the batch from the shapes of `training.trainer.fake_batch` with
 `sharding.batch_sharding`), compiles it and reads XLA's memory analysis of one device's
 partition. Next to it come the analytic per-device bytes of the state, summed from the shard
 shapes of the shardings.
@@ -69,14 +69,14 @@ def _tree_bytes(tree, shardings) -> dict:
 def abstract_batch(cfg, global_batch: int, batch_sharding) -> dict:
     """ShapeDtypeStructs of a fake batch of `global_batch` examples, sharded on the batch axis.
 
-    `_fake_batch` builds numpy arrays, which cannot be traced under jax.eval_shape, so its
+    `fake_batch` builds numpy arrays, which cannot be traced under jax.eval_shape, so its
     shapes are read from a real one-example batch (cheap) and the leading axis is set to
     `global_batch`."""
     import jax
 
-    from experiments.bench_model import _fake_batch
+    from panovla_jax.training.trainer import fake_batch
 
-    one = _fake_batch(cfg, 1)
+    one = fake_batch(cfg, 1)
 
     def grow(x):
         if not x.shape or x.shape[0] != 1:

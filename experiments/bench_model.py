@@ -37,16 +37,6 @@ from panovla_jax.training import freeze, sharding
 from panovla_jax.training import trainer as trainer_lib
 
 
-def _fake_batch(cfg, batch: int) -> dict:
-    m = cfg.model
-    obs = m.fake_observation(batch)
-    return {
-        "observation": jax.tree.map(np.asarray, dataclasses.asdict(obs)),
-        "actions": np.asarray(m.fake_actions(batch)),
-        "action_mask": np.ones((batch, m.action_horizon), bool),
-    }
-
-
 @jax.jit
 def _unzero(tree: dict) -> dict:
     """Leaves that are all zero (zero-initialised norms, gates, the SigLIP head) get N(0, 0.02²)
@@ -135,7 +125,7 @@ def bench_train(cfg, steps: int, mode: str, trace_dir: str | None, ref: dict | N
     tr = trainer_lib.build(cfg)
     state = tr.init_state()
     state = state.replace(trainable=_unzero(state.trainable), frozen=_unzero(state.frozen))
-    data = sharding.to_global_batch(_fake_batch(cfg, tr.global_batch_size), tr.mesh)
+    data = sharding.to_global_batch(trainer_lib.fake_batch(cfg, tr.global_batch_size), tr.mesh)
     n_trainable = int(sum(x.size for x in jax.tree.leaves(state.trainable)))
     n_frozen = int(sum(x.size for x in jax.tree.leaves(state.frozen)))
     check = {}

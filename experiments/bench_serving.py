@@ -34,9 +34,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from experiments import configs
-from experiments.fresh_policy import fresh_policy
-from experiments.serve import load_served_policy
+from experiments import configs, policies
 from panovla_jax import embodiment
 from panovla_jax.policy import Policy
 from panovla_jax.serving import protocol
@@ -163,7 +161,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         if args.checkpoint:
-            policy = load_served_policy(
+            policy = policies.load_policy(
                 args.checkpoint,
                 step=args.step,
                 tokenizer=args.tokenizer,
@@ -171,7 +169,9 @@ def main(argv=None) -> int:
                 num_steps=args.num_steps,
             )
         else:
-            policy = fresh_policy(args.config, args.overrides, args.tokenizer, args.num_steps)
+            policy = policies.fresh_policy(
+                args.config, args.overrides, args.tokenizer, args.num_steps
+            )
     except (configs.ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -19,17 +19,15 @@ import dataclasses
 import json
 import types
 import typing
+from pathlib import Path
 
 from panovla_jax.models.panovla import METHODS, ModelConfig
-from panovla_jax.training.config import DataConfig, TrainConfig
+from panovla_jax.training.config import ConfigError, DataConfig, TrainConfig
 from panovla_jax.training.optimizer import OptimizerConfig
+from sim import tasks as task_registry
 
-TASKS = ("move_pen", "move_block", "open_curtain", "wipe_table")
+TASKS = tuple(task_registry.TASKS)  # the per-task configs follow the simulator's task registry
 PANO_EXPERT_SIZES = ("50m", "100m", "200m", "300m")
-
-
-class ConfigError(ValueError):
-    """A config name, field or value that cannot be used; the message says which."""
 
 
 TINY_MODEL = ModelConfig(
@@ -163,29 +161,16 @@ def apply_overrides(cfg: TrainConfig, overrides: typing.Sequence[str]) -> TrainC
     return cfg
 
 
-def from_json(text: str) -> TrainConfig:
-    """Rebuild a config saved with TrainConfig.to_json (checkpoints, config files)."""
-    raw = json.loads(text)
-
-    def build(cls, data):
-        hints = typing.get_type_hints(cls)
-        kwargs = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in data:
-                continue
-            v = data[f.name]
-            tp = hints[f.name]
-            if dataclasses.is_dataclass(tp):
-                v = build(tp, v)
-            elif typing.get_origin(tp) is tuple and v is not None:
-                v = tuple(v)
-            kwargs[f.name] = v
-        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ConfigError(f"{cls.__name__}: unknown field(s) {', '.join(sorted(unknown))}")
-        return cls(**kwargs)
-
-    try:
-        return build(TrainConfig, raw)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"config file: {e}") from None
+def load_config(name_or_file: str, overrides: typing.Sequence[str] = ()) -> TrainConfig:
+    """A registered config, or a config JSON file (``<run>/run.json`` holds one under
+    "config"), with ``field=value`` overrides applied. Raises ConfigError."""
+    path = Path(name_or_file)
+    if path.suffix == ".json" and path.exists():
+        try:
+            raw = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path}: not JSON ({e})") from None
+        cfg = TrainConfig.from_json(json.dumps(raw.get("config", raw)))
+    else:
+        cfg = get_config(name_or_file)
+    return apply_overrides(cfg, list(overrides))

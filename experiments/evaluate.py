@@ -28,9 +28,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from experiments import serve
-from experiments.fresh_policy import fresh_policy
-from panovla_jax.policy import load_policy
+from experiments import policies
 from sim import metrics
 from sim.env import Env
 from sim.rollout import ClosedLoop
@@ -47,18 +45,13 @@ def policy_fn_for(policy):
                 "images": {c: v[i] for c, v in obs["images"].items()},
                 "pano": obs["pano"][i],
                 "state": obs["state"][i],
-                "prompt": obs["instruction"][i],
+                "prompt": obs["prompt"][i],
             }
             for i in range(n)
         ]
         return policy.infer_batch(raws)["actions"]
 
     return fn
-
-
-def load(checkpoint: str, num_steps: int):
-    """The checkpoint's policy with its training transforms (norm stats, tokenizer)."""
-    return load_policy(checkpoint, serve.make_transforms_factory(checkpoint), num_steps=num_steps)
 
 
 @functools.lru_cache(maxsize=16)
@@ -89,13 +82,13 @@ def evaluate_policy(
     cfg = policy.config
     fn = policy_fn_for(policy)
     stage_names = get_task(task).stages
-    per_setting, frames = {}, []
+    completed, groups, frames = [], [], []
     timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
     for setting in settings:
         loop = closed_loop(task, min(envs, trials), setting, max_steps, cfg.image_size[0],
                            cfg.pano_size[0])  # fmt: skip
         env = loop.env
-        completed = []
+        setting_stages = []
         batches = -(-trials // env.num_envs)
         for b in tqdm(
             range(batches), desc=f"{Path(label).name} {task}/{setting}", disable=not progress
@@ -105,48 +98,24 @@ def evaluate_policy(
                 fn, rng, steps_per_chunk=steps_per_chunk, video_envs=video_envs if not frames else 0
             )
             frames = frames or res.frames
-            completed.append(res.stages)
+            setting_stages.append(res.stages)
             timing["policy_s"] += res.policy_s
             timing["sim_s"] += res.sim_s
             timing["render_s"] += res.render_s
             timing["env_steps"] += res.steps * env.num_envs
-        stages = np.concatenate(completed)[:trials]
-        per_setting[setting] = metrics.evaluate(stages, stage_names)
-    overall = _pool(per_setting, stage_names)
+        completed.append(np.concatenate(setting_stages)[:trials])
+        groups += [setting] * len(completed[-1])
+    # Pooled over every trial of every setting exactly as sim.metrics defines it ("all").
+    by_setting = metrics.evaluate_by_group(np.concatenate(completed), stage_names, groups)
+    overall = by_setting.pop("all")
     return {
         "checkpoint": str(label),
         "method": cfg.method,
         "task": task,
-        "overall": overall,
-        "settings": {s: r.to_dict() for s, r in per_setting.items()},
+        "overall": overall.to_dict(),
+        "settings": {s: r.to_dict() for s, r in by_setting.items()},
         "timing": timing,
         "frames": frames,
-    }
-
-
-def _pool(per_setting: dict, stage_names) -> dict:
-    """SCR/SR over every trial of every setting (trial-weighted)."""
-    n = sum(r.num_trials for r in per_setting.values())
-    sr = sum(r.sr * r.num_trials for r in per_setting.values()) / n
-    scr = sum(r.scr * r.num_trials for r in per_setting.values()) / n
-    successes = round(sr * n)
-    stage_rate = [
-        sum(r.stage_rate[k] * r.num_trials for r in per_setting.values()) / n
-        for k in range(len(stage_names))
-    ]
-    cumulative = [
-        sum(r.cumulative[k] * r.num_trials for r in per_setting.values()) / n
-        for k in range(len(stage_names))
-    ]
-    return {
-        "num_trials": n,
-        "sr": sr,
-        "sr_ci": list(metrics.wilson_interval(successes, n)),
-        "scr": scr,
-        "stage_names": list(stage_names),
-        "stage_rate": stage_rate,
-        "stage_ci": [list(metrics.wilson_interval(round(p * n), n)) for p in stage_rate],
-        "cumulative": cumulative,
     }
 
 
@@ -164,18 +133,19 @@ def plot_stages(results: list[dict], path: Path) -> None:
     for i, r in enumerate(results):
         o = r["overall"]
         label = f"{r['method']} ({Path(r['checkpoint']).name})"
-        err = np.array(o["stage_ci"]).T
-        yerr = np.abs(err - np.array(o["stage_rate"])[None])
+        rate = np.array([o["stage_rate"][s] for s in names])  # to_dict keys stages by name
+        err = np.array([o["stage_ci"][s] for s in names]).T
+        yerr = np.abs(err - rate[None])
         bars = ax.bar(
             x + (i - (len(results) - 1) / 2) * width,
-            o["stage_rate"],
+            rate,
             width,
             yerr=yerr,
             capsize=2,
             label=label,
             alpha=0.8,
         )
-        ax.plot(x, o["cumulative"], "--o", color=bars[0].get_facecolor(), ms=3)
+        ax.plot(x, [o["cumulative"][s] for s in names], "--o", color=bars[0].get_facecolor(), ms=3)
     ax.set_xticks(x, names, rotation=15)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("stage completion")
@@ -221,11 +191,11 @@ def _settings_for(task_name: str, requested: list[str] | None) -> list[str]:
 def _policies(args):
     """(label, policy) for each checkpoint, or the one fresh-weight policy of --config."""
     if args.config:
-        policy = fresh_policy(args.config, args.overrides, num_steps=args.num_steps)
+        policy = policies.fresh_policy(args.config, args.overrides, num_steps=args.num_steps)
         yield f"random:{args.config}", policy
         return
     for ckpt in args.checkpoint:
-        yield ckpt, load(ckpt, args.num_steps)
+        yield ckpt, policies.load_policy(ckpt, num_steps=args.num_steps)
 
 
 def run(args) -> list[dict]:
@@ -293,7 +263,7 @@ def main(argv=None) -> int:
             return 2
     try:
         results = run(args)
-    except (ValueError, FileNotFoundError, KeyError, serve.ServeError) as e:
+    except (ValueError, FileNotFoundError, KeyError, policies.PolicyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(table(results))

@@ -39,17 +39,13 @@ from flax import traverse_util
 from tqdm import tqdm
 
 from data_pipeline.transforms import NormStats
-from experiments import configs
-from experiments.train import load_config
+from experiments import configs, policies
 from panovla_jax import embodiment
 from panovla_jax.models import pano_encoder_checkpoint, pi05_weights
 from panovla_jax.models.panovla import PanoVLAModel
 from panovla_jax.training import checkpoint, freeze, train_state
 from panovla_jax.training.config import TrainConfig
 from panovla_jax.training.optimizer import make_optimizer
-
-ACTION_PROJECTIONS = ("action_in_proj", "action_out_proj")
-ASSETS = "assets"
 
 
 class Pi05ImportError(ValueError):
@@ -79,56 +75,7 @@ def parse_dim_map(spec: str, *, option: str = "--dim-map") -> tuple[int, ...]:
     return tuple(dims)
 
 
-def check_dim_map(dims, public_dim: int, *, option: str = "--dim-map") -> None:
-    if len(dims) != embodiment.ACTION_DIM:
-        raise Pi05ImportError(
-            f"{option} names {len(dims)} public dims; this embodiment has "
-            f"{embodiment.ACTION_DIM} ({', '.join(embodiment.ACTION.names)})"
-        )
-    if len(set(dims)) != len(dims):
-        repeated = sorted({d for d in dims if dims.count(d) > 1})
-        raise Pi05ImportError(f"{option} repeats public dim(s) {repeated}")
-    outside = [d for d in dims if not 0 <= d < public_dim]
-    if outside:
-        raise Pi05ImportError(
-            f"{option} names dim(s) {outside} outside the checkpoint's {public_dim}-D layout"
-        )
-
-
-def permutation(dims, public_dim: int) -> np.ndarray:
-    """[public_dim] public index of each of our dims: the map first, then the unused dims."""
-    rest = [d for d in range(public_dim) if d not in set(dims)]
-    return np.asarray(list(dims) + rest, np.int64)
-
-
 # --------------------------------------------------------------------------- parameters
-
-
-def public_action_dim(public: dict, where: str) -> int:
-    for name in ACTION_PROJECTIONS:
-        if name not in public or "kernel" not in public[name]:
-            raise Pi05ImportError(f"{where}: no {name}/kernel; not a π0.5 params checkpoint")
-    d_in = public["action_in_proj"]["kernel"].shape[0]
-    d_out = public["action_out_proj"]["kernel"].shape[-1]
-    if d_in != d_out:
-        raise Pi05ImportError(
-            f"{where}: action_in_proj takes {d_in}-D actions but action_out_proj gives {d_out}-D"
-        )
-    return int(d_in)
-
-
-def map_projections(public: dict, perm: np.ndarray) -> dict:
-    """The public tree with the action projections permuted to our dim order."""
-    out = dict(public)
-    proj_in = dict(public["action_in_proj"])
-    proj_in["kernel"] = np.asarray(proj_in["kernel"])[perm]  # [A, w]: rows are action dims
-    out["action_in_proj"] = proj_in
-    proj_out = dict(public["action_out_proj"])
-    proj_out["kernel"] = np.asarray(proj_out["kernel"])[:, perm]  # [w, A]
-    if "bias" in proj_out:
-        proj_out["bias"] = np.asarray(proj_out["bias"])[perm]  # [A]
-    out["action_out_proj"] = proj_out
-    return out
 
 
 def build_params(public: dict, cfg: TrainConfig, *, where: str) -> tuple[dict, list[str]]:
@@ -137,30 +84,18 @@ def build_params(public: dict, cfg: TrainConfig, *, where: str) -> tuple[dict, l
     Returns (params as numpy, "/"-joined paths of the fresh leaves).
     """
     model = PanoVLAModel(cfg.model)
-    shapes = model.param_shapes()
     try:
-        merged, _ = pi05_weights.merge_pi05_params(shapes, public)
+        merged, _ = pi05_weights.merge_pi05_params(model.param_shapes(), public)
     except ValueError as e:
         raise Pi05ImportError(f"{where} does not fit config {cfg.name!r}: {e}") from None
     if cfg.pano_encoder and "pano_encoder" in merged:
         merged = pano_encoder_checkpoint.overlay(
             merged, cfg.pano_encoder, cfg.model.pano_encoder_variant
         )
-    flat = traverse_util.flatten_dict(merged)
-    fresh = sorted(k for k, v in flat.items() if isinstance(v, jax.ShapeDtypeStruct))
-    if fresh:
-        # The key training's init_state uses with `pretrained=`, so the fresh leaves are the
-        # ones a fine-tuning run would start from; XLA drops the initialisers of the others.
-        init_rng = jax.random.split(jax.random.key(cfg.seed))[0]
-
-        def init_fresh(rng):
-            full = traverse_util.flatten_dict(model.init(rng))
-            return {"/".join(k): full[k] for k in fresh}
-
-        values = jax.device_get(jax.jit(init_fresh)(init_rng))
-        for k in fresh:
-            flat[k] = np.asarray(values["/".join(k)])
-    return traverse_util.unflatten_dict(flat), ["/".join(k) for k in fresh]
+    # The key training's init_state uses with `pretrained=`, so the fresh leaves are the ones a
+    # fine-tuning run would start from.
+    init_rng = jax.random.split(jax.random.key(cfg.seed))[0]
+    return pi05_weights.fill_fresh(model, merged, init_rng)
 
 
 # --------------------------------------------------------------------------- norm stats
@@ -217,7 +152,8 @@ def map_norm_stats(
 def write_run(
     out: Path, cfg: TrainConfig, params: dict, stats: dict, provenance: dict, tokenizer
 ) -> Path:
-    """``out/checkpoints/0`` (training layout) and ``out/assets``; returns the step directory."""
+    """``out/checkpoints/0`` (training layout) and ``out/assets`` (``experiments.policies``);
+    returns the step directory."""
     optimizer = make_optimizer(cfg.optimizer)
     rng_data = jax.random.key_data(jax.random.key(cfg.seed))
     state = jax.jit(
@@ -236,19 +172,15 @@ def write_run(
         "norm_stats": stats_json,
         "imported_from": provenance,
     }
-    mngr = checkpoint.manager(out / "checkpoints", keep=1, async_save=False)
+    mngr = checkpoint.manager(out / policies.CHECKPOINTS, keep=1, async_save=False)
     try:
         checkpoint.save(mngr, 0, state.params, state.opt_state, meta)
         mngr.wait_until_finished()
     finally:
         mngr.close()
-    assets = out / ASSETS
-    assets.mkdir(exist_ok=True)
-    (assets / "norm_stats.json").write_text(json.dumps({"norm_stats": stats_json}, indent=1))
-    if tokenizer:
-        shutil.copyfile(tokenizer, assets / "tokenizer.model")
-    (out / "import.json").write_text(json.dumps(provenance, indent=1))
-    return out / "checkpoints" / "0"
+    policies.write_assets(out, stats, tokenizer)
+    (out / policies.IMPORT_FILE).write_text(json.dumps(provenance, indent=1))
+    return out / policies.CHECKPOINTS / "0"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -273,7 +205,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> dict:
     """The import; returns a summary. Raises Pi05ImportError / ConfigError with the reason."""
-    cfg = load_config(args.config, args.overrides)
+    cfg = configs.load_config(args.config, args.overrides)
     if cfg.model.real_action_dim != embodiment.ACTION_DIM:
         raise Pi05ImportError(
             f"config {cfg.name!r} has real_action_dim {cfg.model.real_action_dim}, not the "
@@ -298,15 +230,21 @@ def run(args: argparse.Namespace) -> dict:
             public = pi05_weights.load_pi05_params(args.params)
         except (FileNotFoundError, ValueError) as e:
             raise Pi05ImportError(str(e)) from None
-        public_dim = public_action_dim(public, args.params)
+        try:
+            public_dim = pi05_weights.public_action_dim(public, args.params)
+        except ValueError as e:
+            raise Pi05ImportError(str(e)) from None
         if public_dim != cfg.model.action_dim:
             raise Pi05ImportError(
                 f"{args.params}: the checkpoint's actions are {public_dim}-D (action_in_proj/"
                 f"kernel {tuple(public['action_in_proj']['kernel'].shape)}) but config "
                 f"{cfg.name!r} pads to model.action_dim={cfg.model.action_dim}"
             )
-        check_dim_map(action_dims, public_dim)
-        check_dim_map(state_dims, public_dim, option="--state-dim-map")
+        try:
+            pi05_weights.check_dim_map(action_dims, public_dim)
+            pi05_weights.check_dim_map(state_dims, public_dim, option="--state-dim-map")
+        except ValueError as e:
+            raise Pi05ImportError(str(e)) from None
         stats = map_norm_stats(
             Path(args.norm_stats),
             action_dims,
@@ -317,8 +255,9 @@ def run(args: argparse.Namespace) -> dict:
         bar.update(1)
 
         bar.set_postfix_str("merging")
-        perm = permutation(action_dims, public_dim)
-        params, fresh = build_params(map_projections(public, perm), cfg, where=args.params)
+        perm = pi05_weights.action_permutation(action_dims, public_dim)
+        public_ours = pi05_weights.permute_action_projections(public, perm)
+        params, fresh = build_params(public_ours, cfg, where=args.params)
         bar.update(1)
 
         bar.set_postfix_str("writing")

@@ -35,9 +35,8 @@ from tqdm import tqdm
 
 from data_pipeline import Dataset
 from data_pipeline.manifest import DatasetError
-from experiments import serve
+from experiments import policies
 from panovla_jax import embodiment
-from panovla_jax.policy import load_policy
 
 LAYOUT = embodiment.ACTION
 OMEGA = LAYOUT.index("base_omega")
@@ -102,7 +101,7 @@ def summarise(rows: list[dict], threshold: float) -> dict:
 
 def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold: float,
                         batch: int, progress: bool = True) -> dict:  # fmt: skip
-    policy = load_policy(checkpoint, serve.make_transforms_factory(checkpoint))
+    policy = policies.load_policy(checkpoint)
     horizon = policy.config.action_horizon
     plan = list(queries(ds, stride))
     actions = ds.lowdim()["action"]  # every frame's recorded action, [n, 17]
@@ -182,7 +181,7 @@ def main(argv=None) -> int:
             )  # fmt: skip
             for c in args.checkpoint
         ]
-    except (DatasetError, ValueError, FileNotFoundError, KeyError, serve.ServeError) as e:
+    except (DatasetError, ValueError, FileNotFoundError, KeyError, policies.PolicyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)

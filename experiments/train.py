@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -22,8 +21,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from experiments import configs
-from panovla_jax.training import checkpoint, freeze, sharding, train_state
+from experiments import configs, policies
+from panovla_jax.training import checkpoint, sharding
 from panovla_jax.training import trainer as trainer_lib
 from panovla_jax.training.config import TrainConfig
 from panovla_jax.training.synthetic import SyntheticSource
@@ -33,16 +32,6 @@ log = logging.getLogger("train")
 
 class NonFiniteLossError(RuntimeError):
     """Training produced NaN/Inf; the message names the step and the last good checkpoint."""
-
-
-def load_config(name_or_file: str, overrides: list[str]) -> TrainConfig:
-    path = Path(name_or_file)
-    if path.suffix == ".json" and path.exists():
-        raw = json.loads(path.read_text())
-        cfg = configs.from_json(json.dumps(raw.get("config", raw)))
-    else:
-        cfg = configs.get_config(name_or_file)
-    return configs.apply_overrides(cfg, overrides)
 
 
 def make_data(cfg: TrainConfig, local_batch_size: int):
@@ -69,38 +58,19 @@ def run(
     config_json = cfg.to_json()
     run_dir = Path(cfg.run_dir)
     resuming = checkpoint.claim_run_dir(run_dir, config_json, overwrite=cfg.overwrite)
-    mngr = checkpoint.manager(run_dir / "checkpoints", keep=cfg.keep)
+    mngr = checkpoint.manager(run_dir / policies.CHECKPOINTS, keep=cfg.keep)
+    norm_stats = None  # JSON form, for the checkpoint meta; None for synthetic data
     if data is None:
-        data, norm_stats = make_data(cfg, trainer.local_batch_size)
-        if norm_stats is not None:
-            norm_stats = {k: v.to_json() for k, v in norm_stats.items()}
-            _copy_assets(cfg, run_dir, norm_stats)
-    else:
-        norm_stats = None
+        data, stats = make_data(cfg, trainer.local_batch_size)
+        if stats is not None:
+            norm_stats = {k: v.to_json() for k, v in stats.items()}
+            if jax.process_index() == 0:
+                policies.write_assets(run_dir, stats, policies.dataset_tokenizer(cfg))
 
-    start = checkpoint.latest_step(run_dir / "checkpoints") if resuming else None
+    start = checkpoint.latest_step(run_dir / policies.CHECKPOINTS) if resuming else None
     if start is not None:
-        abstract = trainer.abstract_state()
-        abstract_params = jax.tree.map(
-            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-            abstract.params,
-            trainer.state_shardings.params,
-        )
-        abstract_opt = jax.tree.map(
-            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-            abstract.opt_state,
-            trainer.state_shardings.opt_state,
-        )
-        params, opt_state, meta = checkpoint.restore(mngr, start, abstract_params, abstract_opt)
-        trainable, frozen = freeze.partition(params, cfg.frozen)
-        state = train_state.TrainState(
-            step=jax.numpy.asarray(meta["step"], jax.numpy.int32),
-            trainable=trainable,
-            frozen=frozen,
-            opt_state=opt_state,
-            rng=trainer.state_rng(),
-        )
-        data.set_state(_loader_state_from_json(meta["loader_state"]))
+        state, loader_state, _ = trainer.restore_state(mngr, start)
+        data.set_state(loader_state)
         print(f"resumed {run_dir} at step {start}", flush=True)
     else:
         state = trainer.init_state()
@@ -127,7 +97,7 @@ def run(
                     f"non-finite loss ({float(metrics['loss'])}) or gradient at step {step}; "
                     f"stopped. Last good checkpoint: "
                     f"{'step ' + str(last_saved) if last_saved is not None else 'none'} in "
-                    f"{run_dir / 'checkpoints'}"
+                    f"{run_dir / policies.CHECKPOINTS}"
                 )
             loss = float(metrics["loss"])
             history.append(loss)
@@ -151,13 +121,9 @@ def run(
                 if not progress:
                     print(json.dumps(record), flush=True)
             if step % cfg.save_every == 0 or step == cfg.num_train_steps:
-                meta = {
-                    "step": step,
-                    "config": json.loads(config_json),
-                    "norm_stats": norm_stats,
-                    "loader_state": _loader_state_to_json(data.get_state()),
-                }
-                checkpoint.save(mngr, step, state.params, state.opt_state, meta)
+                trainer.save(
+                    mngr, state, trainer.checkpoint_meta(step, data.get_state(), norm_stats)
+                )
                 last_saved = step
     finally:
         bar.close()
@@ -166,30 +132,6 @@ def run(
         if tb is not None:
             tb.close()
     return {"step": step, "losses": history, "run_dir": str(run_dir)}
-
-
-def _loader_state_to_json(state) -> dict:
-    """Loader states are bytes (grain) or JSON values (synthetic); the meta file is JSON."""
-    if isinstance(state, bytes):
-        return {"bytes": state.decode("utf-8")}
-    return {"json": state}
-
-
-def _loader_state_from_json(obj: dict):
-    return obj["bytes"].encode("utf-8") if "bytes" in obj else obj["json"]
-
-
-def _copy_assets(cfg: TrainConfig, run_dir: Path, norm_stats: dict) -> None:
-    """Keep what inference needs beside the checkpoints: norm stats and the tokenizer."""
-    if jax.process_index() != 0:
-        return
-    assets = run_dir / "assets"
-    assets.mkdir(exist_ok=True)
-    (assets / "norm_stats.json").write_text(json.dumps({"norm_stats": norm_stats}))
-    root = Path(cfg.data.dataset)
-    tokenizer = Path(cfg.data.tokenizer) if cfg.data.tokenizer else root / "tokenizer.model"
-    if tokenizer.exists():
-        shutil.copyfile(tokenizer, assets / "tokenizer.model")
 
 
 def _tensorboard(run_dir: Path):
@@ -215,7 +157,7 @@ def main(argv=None) -> int:
     if not args.config:
         parser.error("--config is required (see --list)")
     try:
-        cfg = load_config(args.config, args.overrides)
+        cfg = configs.load_config(args.config, args.overrides)
     except configs.ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         return 2

@@ -23,7 +23,7 @@ from sim.env import Env, make_renderer
 
 # policy_fn(observation) -> absolute actions [n, H, 17], where observation is
 # {"images": {cam: uint8 [n, h, w, 3]}, "pano": uint8 [n, P, 2P, 3], "state": float32 [n, 17],
-#  "instruction": list[str] of n}.
+#  "prompt": list[str] of n}: the keys of panovla_jax.policy's raw observation, batched.
 PolicyFn = Callable[[dict], np.ndarray]
 
 
@@ -54,14 +54,11 @@ class ClosedLoop:
 
     def observe(self, state) -> dict:
         images = jax.device_get(self._render(state.data))
-        settings = np.asarray(state.setting)
         return {
             "images": {c: images[c]["rgb"] for c in embodiment.LOCAL_CAMERAS},
             "pano": images[embodiment.PANO_CAMERA]["rgb"],
             "state": np.asarray(state.obs["state"], np.float32),
-            "instruction": [
-                self.env.task.instruction(self.env.task.settings[int(s)]) for s in settings
-            ],
+            "prompt": self.env.instructions(state),
         }
 
     def run(

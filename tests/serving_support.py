@@ -14,7 +14,7 @@ import numpy as np
 
 from data_pipeline.transforms import NormStats
 from experiments.configs import TINY_MODEL
-from experiments.serve import build_transforms
+from experiments.policies import build_transforms
 from panovla_jax import embodiment
 from panovla_jax.models.panovla import ModelConfig, PanoVLAModel
 from panovla_jax.models.tokenizer import format_prompt, train_tiny_sentencepiece

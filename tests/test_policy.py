@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.serve import build_transforms, load_served_policy
+from experiments import policies
+from experiments.policies import build_transforms
 from panovla_jax import embodiment
 from panovla_jax.models.panovla import PanoVLAModel
 from panovla_jax.policy import ObservationError, Policy, PolicyError, load_policy
@@ -171,7 +172,7 @@ def test_a_loaded_checkpoint_answers_like_the_policy_it_was_saved_from(policy, t
         tmp_path / "run", support.train_config(tokenizer=tokenizer),
         support.random_params(support.MODEL), support.norm_stats(), step=3,
     )  # fmt: skip
-    loaded = load_served_policy(str(run))
+    loaded = policies.load_policy(str(run))
     assert loaded.metadata["step"] == 3 and loaded.metadata["norm_stats_source"] == "checkpoint"
     assert loaded.metadata["tokenizer_source"] == str(tokenizer)
     obs = support.raw_observation(0)

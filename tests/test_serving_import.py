@@ -15,7 +15,7 @@ import pytest
 from flax import traverse_util
 
 from experiments import import_pi05
-from experiments.serve import load_served_policy
+from experiments.policies import load_policy
 from panovla_jax import embodiment
 from panovla_jax.models import pano_encoder_checkpoint, pi05_weights
 from panovla_jax.training import checkpoint
@@ -85,7 +85,7 @@ def test_import_gives_a_servable_checkpoint_of_the_public_weights(public, tmp_pa
     assert meta["step"] == 0 and meta["imported_from"]["dim_map"] == list(DIM_MAP)
     got = traverse_util.flatten_dict(params, sep="/")
     want = traverse_util.flatten_dict(public["params"], sep="/")
-    perm = import_pi05.permutation(DIM_MAP, PUBLIC_DIM)
+    perm = pi05_weights.action_permutation(DIM_MAP, PUBLIC_DIM)
     assert sorted(perm) == list(range(PUBLIC_DIM))
     for path, value in want.items():
         value = np.asarray(value)
@@ -120,7 +120,7 @@ def test_import_gives_a_servable_checkpoint_of_the_public_weights(public, tmp_pa
     assert (out / "assets" / "tokenizer.model").is_file()
 
     # serve's loader finds config, norm stats and tokenizer in the run and answers requests.
-    policy = load_served_policy(str(out))
+    policy = load_policy(str(out))
     assert policy.metadata["tokenizer_source"].endswith("assets/tokenizer.model")
     actions = policy.infer(support.raw_observation(0))["actions"]
     assert actions.shape == (support.MODEL.action_horizon, embodiment.ACTION_DIM)

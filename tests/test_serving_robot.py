@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from data_pipeline.transforms import InputTransform, load_prompt_tokenizer
-from experiments import bench_serving, run_robot, serve
+from experiments import bench_serving, policies, run_robot, serve
 from panovla_jax import embodiment
 from panovla_jax.serving.client import PolicyClient
 
@@ -40,7 +40,7 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def local_policy(run_dir):
-    pol = serve.load_served_policy(str(run_dir))
+    pol = policies.load_policy(str(run_dir))
     pol.warmup()
     return pol
 

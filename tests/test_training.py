@@ -14,6 +14,7 @@ import pytest
 from experiments import configs, train
 from panovla_jax.training import checkpoint, freeze
 from panovla_jax.training import trainer as trainer_lib
+from panovla_jax.training.config import TrainConfig
 from panovla_jax.training.synthetic import SyntheticSource
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -129,7 +130,7 @@ def test_overrides_and_json_round_trip():
     )
     assert cfg.num_train_steps == 7 and cfg.model.method == "pi05"
     assert cfg.frozen == ("lm", "siglip") and cfg.model.pano_size == (32, 64)
-    assert configs.from_json(cfg.to_json()) == cfg
+    assert TrainConfig.from_json(cfg.to_json()) == cfg
 
 
 def test_every_registered_config_resolves():

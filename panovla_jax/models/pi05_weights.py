@@ -8,8 +8,10 @@ every leaf path in an extra ``"value"`` key. PanoVLA keeps the same nesting for 
 adds its own (the panorama expert ``*_2`` inside ``llm``, the panorama encoder, ...), so loading is
 a strict path-by-path merge: every checkpoint leaf must land on a model leaf of the same shape.
 
-Mapping the 32-D padded action/state projections onto another action width is left to the
-caller; this module never reshapes weights.
+Another robot's action layout is mapped onto the public one by permuting the 32-D padded action
+projections (:func:`action_permutation`, :func:`permute_action_projections`: our dim i takes
+public dim map[i]); leaves the checkpoint lacks are initialised as the model initialises them
+(:func:`fill_fresh`). This module never reshapes weights.
 """
 
 from __future__ import annotations
@@ -23,7 +25,11 @@ import orbax.checkpoint as ocp
 from etils import epath
 from flax import traverse_util
 
+from panovla_jax import embodiment
+
 Path = tuple[str, ...]
+
+ACTION_PROJECTIONS = ("action_in_proj", "action_out_proj")
 
 
 def _checkpoint_dir(path: str | os.PathLike) -> epath.Path:
@@ -121,3 +127,76 @@ def save_params_in_public_layout(path: str | os.PathLike, params: dict) -> None:
     host_params = jax.tree.map(np.asarray, params)
     with ocp.PyTreeCheckpointer() as checkpointer:
         checkpointer.save(directory, {"params": host_params})
+
+
+def public_action_dim(public: dict, where: str) -> int:
+    """The padded action width of a public params tree (its action projections' width)."""
+    for name in ACTION_PROJECTIONS:
+        if name not in public or "kernel" not in public[name]:
+            raise ValueError(f"{where}: no {name}/kernel; not a π0.5 params checkpoint")
+    d_in = public["action_in_proj"]["kernel"].shape[0]
+    d_out = public["action_out_proj"]["kernel"].shape[-1]
+    if d_in != d_out:
+        raise ValueError(
+            f"{where}: action_in_proj takes {d_in}-D actions but action_out_proj gives {d_out}-D"
+        )
+    return int(d_in)
+
+
+def check_dim_map(dims: Sequence[int], public_dim: int, *, option: str = "--dim-map") -> None:
+    """`dims` names one distinct public dim for each of this embodiment's 17 action dims.
+
+    ``option`` names what gave the map, for the ValueError."""
+    if len(dims) != embodiment.ACTION_DIM:
+        raise ValueError(
+            f"{option} names {len(dims)} public dims; this embodiment has "
+            f"{embodiment.ACTION_DIM} ({', '.join(embodiment.ACTION.names)})"
+        )
+    if len(set(dims)) != len(dims):
+        repeated = sorted({d for d in dims if list(dims).count(d) > 1})
+        raise ValueError(f"{option} repeats public dim(s) {repeated}")
+    outside = [d for d in dims if not 0 <= d < public_dim]
+    if outside:
+        raise ValueError(
+            f"{option} names dim(s) {outside} outside the checkpoint's {public_dim}-D layout"
+        )
+
+
+def action_permutation(dims: Sequence[int], public_dim: int) -> np.ndarray:
+    """[public_dim] public index of each of our dims: the map first, then the unused dims in
+    ascending order (so the layers stay a permutation of the public ones)."""
+    used = set(dims)
+    rest = [d for d in range(public_dim) if d not in used]
+    return np.asarray(list(dims) + rest, np.int64)
+
+
+def permute_action_projections(public: dict, perm: np.ndarray) -> dict:
+    """The public tree with the action projections permuted to our dim order (perm [A])."""
+    out = dict(public)
+    proj_in = dict(public["action_in_proj"])
+    proj_in["kernel"] = np.asarray(proj_in["kernel"])[perm]  # [A, w]: rows are action dims
+    out["action_in_proj"] = proj_in
+    proj_out = dict(public["action_out_proj"])
+    proj_out["kernel"] = np.asarray(proj_out["kernel"])[:, perm]  # [w, A]
+    if "bias" in proj_out:
+        proj_out["bias"] = np.asarray(proj_out["bias"])[perm]  # [A]
+    out["action_out_proj"] = proj_out
+    return out
+
+
+def fill_fresh(model, merged: dict, init_rng: jax.Array) -> tuple[dict, list[str]]:
+    """`merged` (a params tree whose absent leaves are still ``jax.ShapeDtypeStruct``s, as
+    `merge_pi05_params` leaves a tree of shapes) with those leaves initialised by
+    ``model.init(init_rng)``. Returns (numpy params, "/"-joined paths of the fresh leaves)."""
+    flat = traverse_util.flatten_dict(merged)
+    fresh = sorted(k for k, v in flat.items() if isinstance(v, jax.ShapeDtypeStruct))
+    if fresh:
+        # Only the fresh leaves leave the jitted init, so XLA drops the other initialisers.
+        def init_fresh(rng):
+            full = traverse_util.flatten_dict(model.init(rng))
+            return {_join(k): full[k] for k in fresh}
+
+        values = jax.device_get(jax.jit(init_fresh)(init_rng))
+        for k in fresh:
+            flat[k] = np.asarray(values[_join(k)])
+    return traverse_util.unflatten_dict(flat), [_join(k) for k in fresh]

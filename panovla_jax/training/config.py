@@ -8,9 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 
 from panovla_jax.models.panovla import ModelConfig
 from panovla_jax.training.optimizer import OptimizerConfig
+
+
+class ConfigError(ValueError):
+    """A config name, field or value that cannot be used; the message says which."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,3 +60,37 @@ class TrainConfig:
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainConfig:
+        """The config `to_json` wrote (checkpoint metas, run.json, config files).
+
+        Raises ConfigError naming the section and field that do not fit.
+        """
+        try:
+            return _from_dict(cls, json.loads(text))
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"config file: not JSON ({e})") from None
+        except (TypeError, ValueError, AttributeError) as e:
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(f"config file: {e}") from None
+
+
+def _from_dict(cls, data: dict):
+    """One dataclass (nested sections recursively) from its `asdict` form; JSON lists become
+    the tuples the fields declare."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"{cls.__name__}: unknown field(s) {', '.join(sorted(unknown))}")
+    kwargs = {}
+    for name in names & set(data):
+        v, tp = data[name], hints[name]
+        if dataclasses.is_dataclass(tp):
+            v = _from_dict(tp, v)
+        elif typing.get_origin(tp) is tuple and v is not None:
+            v = tuple(v)
+        kwargs[name] = v
+    return cls(**kwargs)

@@ -2,12 +2,15 @@
 
 Parameters are created directly in their sharded layout (shapes from eval_shape, shardings
 from the FSDP rule), optionally overlaid with public π0.5 weights, then split into trainable
-and frozen parts.
+and frozen parts. :meth:`Trainer.checkpoint_meta` and :meth:`Trainer.restore_state` are the two
+halves of resume: what a checkpoint's meta holds (step, config, norm stats, the data loader's
+state) and the train state and loader state rebuilt from it in their shardings.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 
 import flax.traverse_util
@@ -18,7 +21,7 @@ from jax.sharding import Mesh
 
 from panovla_jax.models import pano_encoder_checkpoint, pi05_weights
 from panovla_jax.models.panovla import PanoVLAModel
-from panovla_jax.training import freeze, sharding, train_state
+from panovla_jax.training import checkpoint, freeze, sharding, train_state
 from panovla_jax.training.config import TrainConfig
 from panovla_jax.training.optimizer import make_optimizer
 from panovla_jax.training.train_step import train_step
@@ -85,6 +88,60 @@ class Trainer:
             log.info("loaded the panorama encoder from %s", cfg.pano_encoder)
         return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data, params)
 
+    def checkpoint_meta(self, step: int, loader_state, norm_stats: dict | None = None) -> dict:
+        """The meta saved with a step: what resume and inference read back.
+
+        loader_state: the data iterator's get_state() (grain bytes or a JSON value);
+        norm_stats: {"state"|"actions": NormStats.to_json()} or None (synthetic data).
+        """
+        return {
+            "step": int(step),
+            "config": json.loads(self.config.to_json()),
+            "norm_stats": norm_stats,
+            "loader_state": _loader_state_to_json(loader_state),
+        }
+
+    def save(self, mngr, state: train_state.TrainState, meta: dict) -> None:
+        """One (asynchronous) checkpoint of `state` at meta["step"]."""
+        checkpoint.save(mngr, meta["step"], state.params, state.opt_state, meta)
+
+    def restore_state(self, mngr, step: int) -> tuple[train_state.TrainState, object, dict]:
+        """(train state, data-loader state, meta) of a saved step, restored straight into the
+        trainer's shardings; set the loader state on the data iterator to resume its order."""
+        abstract = self.abstract_state()
+
+        def target(tree, shardings):
+            return jax.tree.map(
+                lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), tree, shardings
+            )
+
+        params, opt_state, meta = checkpoint.restore(
+            mngr,
+            step,
+            target(abstract.params, self.state_shardings.params),
+            target(abstract.opt_state, self.state_shardings.opt_state),
+        )
+        trainable, frozen = freeze.partition(params, self.config.frozen)
+        state = train_state.TrainState(
+            step=jax.numpy.asarray(meta["step"], jax.numpy.int32),
+            trainable=trainable,
+            frozen=frozen,
+            opt_state=opt_state,
+            rng=self.state_rng(),
+        )
+        return state, _loader_state_from_json(meta["loader_state"]), meta
+
+
+def _loader_state_to_json(state) -> dict:
+    """Loader states are bytes (grain) or JSON values (synthetic); the meta file is JSON."""
+    if isinstance(state, bytes):
+        return {"bytes": state.decode("utf-8")}
+    return {"json": state}
+
+
+def _loader_state_from_json(obj: dict):
+    return obj["bytes"].encode("utf-8") if "bytes" in obj else obj["json"]
+
 
 def build(config: TrainConfig, devices=None) -> Trainer:
     mesh = sharding.make_mesh(config.fsdp_devices, devices)
@@ -102,6 +159,18 @@ def build(config: TrainConfig, devices=None) -> Trainer:
         donate_argnums=(0,),
     )
     return trainer
+
+
+def fake_batch(cfg: TrainConfig, batch: int) -> dict:
+    """A training batch of `batch` fake examples of cfg.model, as numpy (what the data loader
+    yields): {"observation": Observation fields, "actions" [b, H, A], "action_mask" [b, H]}."""
+    m = cfg.model
+    obs = m.fake_observation(batch)
+    return {
+        "observation": jax.tree.map(np.asarray, dataclasses.asdict(obs)),
+        "actions": np.asarray(m.fake_actions(batch)),
+        "action_mask": np.ones((batch, m.action_horizon), bool),
+    }
 
 
 def parameter_overview(state: train_state.TrainState) -> str:

@@ -1,0 +1,260 @@
+"""The run directory and policy assembly: the one place that knows a run's layout on disk and
+builds a :class:`panovla_jax.policy.Policy` from it (after openpi's ``policy_config.py``).
+
+A run directory (``runs/<name>``; ``experiments.train`` and ``experiments.import_pi05`` write it):
+
+  <run>/run.json                 the run's config fingerprint (``training.checkpoint.RUN_FILE``)
+  <run>/checkpoints/<step>/...   Orbax params, opt_state, meta (``training.checkpoint``)
+  <run>/assets/norm_stats.json   what inference needs beside the weights: the norm stats
+  <run>/assets/tokenizer.model   and the SentencePiece prompt tokenizer
+
+Norm stats resolve from an explicit file, else the checkpoint's meta, else the run's
+``assets/norm_stats.json``, else the config's ``data.norm_stats`` / ``<dataset>/norm_stats.json``;
+a checkpoint trained on the synthetic set (``data.source=synthetic``, already in model space)
+gets identity statistics. The tokenizer resolves from an explicit file, else the run's
+``assets/tokenizer.model``, else the config's ``data.tokenizer`` / ``<dataset>/tokenizer.model``.
+
+The serving transforms are training's ``InputTransform`` (no augmentation) and
+``OutputTransform``; the policy's raw observation keys are the server's (``"prompt"``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from data_pipeline.loader import TOKENIZER_NAME
+from data_pipeline.manifest import NORM_STATS_NAME
+from data_pipeline.transforms import (
+    InputTransform,
+    NormStats,
+    OutputTransform,
+    load_norm_stats,
+    load_prompt_tokenizer,
+    norm_stats_from_json,
+)
+from experiments import configs
+from panovla_jax import embodiment
+from panovla_jax.models.panovla import ModelConfig, PanoVLAModel
+from panovla_jax.models.tokenizer import PromptTokenizer, format_prompt, train_tiny_sentencepiece
+from panovla_jax.policy import Policy
+from panovla_jax.policy import load_policy as load_policy_with
+from panovla_jax.training.config import TrainConfig
+
+CHECKPOINTS = "checkpoints"  # Orbax step directories of the run
+ASSETS = "assets"  # beside the checkpoints: what inference needs besides the weights
+IMPORT_FILE = "import.json"  # provenance of an imported (π0.5) run
+
+
+class PolicyError(RuntimeError):
+    """A checkpoint that cannot be made a policy as asked; the message says what is missing."""
+
+
+# ------------------------------------------------------------------------------ run directory
+
+
+def run_dir_of(checkpoint: str | Path) -> Path:
+    """The run directory of a --checkpoint argument (the run itself or its checkpoints folder)."""
+    path = Path(checkpoint)
+    if (path / CHECKPOINTS).is_dir() or path.name != CHECKPOINTS:
+        return path
+    return path.parent
+
+
+def write_assets(
+    run_dir: str | Path, norm_stats: dict[str, NormStats], tokenizer: str | Path | None
+) -> Path:
+    """``<run>/assets``: the norm stats and (when the file exists) a copy of the tokenizer."""
+    assets = Path(run_dir) / ASSETS
+    assets.mkdir(parents=True, exist_ok=True)
+    stats_json = {k: v.to_json() for k, v in norm_stats.items()}
+    (assets / NORM_STATS_NAME).write_text(json.dumps({"norm_stats": stats_json}, indent=1))
+    if tokenizer and Path(tokenizer).is_file():
+        shutil.copyfile(tokenizer, assets / TOKENIZER_NAME)
+    return assets
+
+
+def dataset_tokenizer(cfg: TrainConfig) -> Path:
+    """The tokenizer a config trains with: data.tokenizer, else <dataset>/tokenizer.model."""
+    return (
+        Path(cfg.data.tokenizer) if cfg.data.tokenizer else Path(cfg.data.dataset) / TOKENIZER_NAME
+    )
+
+
+def identity_norm_stats() -> dict[str, NormStats]:
+    """Statistics under which quantile normalisation is the identity on [-1, 1]."""
+    d = embodiment.ACTION_DIM
+    one = NormStats(
+        mean=np.zeros(d, np.float32),
+        std=np.ones(d, np.float32),
+        q01=np.full(d, -1.0, np.float32),
+        q99=np.ones(d, np.float32),
+    )
+    return {"state": one, "actions": one}
+
+
+def resolve_norm_stats(meta: dict, cfg, override: str | None, run_dir: Path) -> tuple[dict, str]:
+    """(norm stats, where they came from); see the module docstring for the order."""
+    try:
+        if override:
+            return load_norm_stats(override), override
+        if meta.get("norm_stats"):
+            return norm_stats_from_json(meta["norm_stats"], where="checkpoint meta"), "checkpoint"
+    except (FileNotFoundError, ValueError) as e:
+        raise PolicyError(str(e)) from None
+    data = cfg.data
+    candidates = [run_dir / ASSETS / NORM_STATS_NAME]
+    if data.norm_stats:
+        candidates.append(Path(data.norm_stats))
+    if data.dataset:
+        candidates.append(Path(data.dataset) / NORM_STATS_NAME)
+    for path in candidates:
+        if path.is_file():
+            try:
+                return load_norm_stats(path), str(path)
+            except ValueError as e:
+                raise PolicyError(str(e)) from None
+    if data.source == "synthetic":
+        return identity_norm_stats(), "identity (trained on the synthetic set)"
+    tried = ", ".join(str(p) for p in candidates)
+    raise PolicyError(f"the checkpoint has no norm stats (tried {tried}); pass --norm-stats FILE")
+
+
+def resolve_tokenizer(cfg, override: str | None, run_dir: Path) -> Path:
+    """The prompt tokenizer's file; see the module docstring for the order."""
+    if override:
+        return Path(override)
+    if (run_dir / ASSETS / TOKENIZER_NAME).is_file():
+        return run_dir / ASSETS / TOKENIZER_NAME
+    if cfg.data.tokenizer or cfg.data.dataset:
+        return dataset_tokenizer(cfg)
+    raise PolicyError(
+        f"no {run_dir / ASSETS / TOKENIZER_NAME} and the checkpoint's config names no "
+        "tokenizer (data.tokenizer / data.dataset); "
+        "pass --tokenizer FILE (the SentencePiece model it was trained with)"
+    )
+
+
+# -------------------------------------------------------------------------------- transforms
+
+
+class ServingInputTransform:
+    """The policy's raw observation → the training InputTransform's model sample.
+
+    The raw key is the server's ``"prompt"``; the dataset's record field, which InputTransform
+    reads, is ``"instruction"``: this is the one place the name changes.
+    """
+
+    def __init__(self, transform: InputTransform):
+        self.transform = transform
+
+    def __call__(self, raw: dict) -> dict:
+        sample = self.transform(
+            {
+                "images": raw["images"],
+                "pano": raw["pano"],
+                "state": raw["state"],
+                "instruction": raw["prompt"],
+            }
+        )
+        return sample["observation"]
+
+
+def build_transforms(
+    norm_stats: dict[str, NormStats], model: ModelConfig, tokenizer_path: str | Path
+) -> tuple[ServingInputTransform, OutputTransform]:
+    """The serving transforms: training's InputTransform without augmentation, OutputTransform."""
+    path = Path(tokenizer_path)
+    if not path.is_file():
+        raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
+    vocab = PromptTokenizer(path, model.max_token_len).vocab_size
+    if vocab > model.vocab_size:
+        raise PolicyError(
+            f"tokenizer {path} has {vocab} tokens, more than the model's vocabulary "
+            f"({model.vocab_size}): not the tokenizer this model was trained with"
+        )
+    transform = InputTransform(
+        norm_stats=norm_stats,
+        image_size=tuple(model.image_size),
+        pano_size=tuple(model.pano_size),
+        model_action_dim=model.action_dim,
+        tokenizer=load_prompt_tokenizer(path, model.max_token_len),
+        augment=None,
+    )
+    return ServingInputTransform(transform), OutputTransform(norm_stats)
+
+
+def make_transforms_factory(
+    checkpoint: str | Path, norm_stats: str | None = None, tokenizer: str | None = None
+):
+    """``make_transforms(meta, model_config)`` for ``panovla_jax.policy.load_policy`` of
+    ``checkpoint``, with optional overrides of the norm stats and tokenizer files.
+
+    The factory records where the stats and the tokenizer came from in ``.sources``.
+    """
+    sources: dict = {}
+    run_dir = run_dir_of(checkpoint)
+
+    def make(meta: dict, model: ModelConfig):
+        try:
+            cfg = TrainConfig.from_json(json.dumps(meta["config"]))
+        except (KeyError, ValueError) as e:
+            raise PolicyError(f"checkpoint meta holds no usable config: {e}") from None
+        stats, stats_source = resolve_norm_stats(meta, cfg, norm_stats, run_dir)
+        tok = resolve_tokenizer(cfg, tokenizer, run_dir)
+        sources.update(norm_stats=stats_source, tokenizer=str(tok), name=cfg.name)
+        return build_transforms(stats, model, tok)
+
+    make.sources = sources
+    return make
+
+
+# ---------------------------------------------------------------------------------- policies
+
+
+def load_policy(
+    checkpoint: str | Path,
+    *,
+    step: int | None = None,
+    tokenizer: str | None = None,
+    norm_stats: str | None = None,
+    num_steps: int = 10,
+    seed: int = 0,
+) -> Policy:
+    """A run's policy with its training transforms (not yet warm); metadata says what was
+    loaded (checkpoint, step, config name, norm-stats and tokenizer sources)."""
+    factory = make_transforms_factory(checkpoint, norm_stats, tokenizer)
+    policy = load_policy_with(checkpoint, factory, step=step, num_steps=num_steps, seed=seed)
+    policy.metadata.update(
+        config=factory.sources["name"],
+        norm_stats_source=factory.sources["norm_stats"],
+        tokenizer_source=factory.sources["tokenizer"],
+    )
+    return policy
+
+
+def fresh_policy(config_name: str, overrides=(), tokenizer: str | None = None,
+                 num_steps: int = 10) -> Policy:  # fmt: skip
+    """A policy of a named config with fresh random weights, for benchmarks that need no
+    checkpoint.
+
+    The weights are the model's initialisers under the config's seed, the norm stats are the
+    identity, and without a tokenizer file a small SentencePiece model is trained on the spot:
+    every prompt is padded to the model's token length, so the tokenizer changes none of the
+    work timed. Raises configs.ConfigError for an unknown config or override.
+    """
+    cfg = configs.load_config(config_name, list(overrides))
+    model = PanoVLAModel(cfg.model)
+    params = jax.jit(model.init)(jax.random.key(cfg.seed))
+    if tokenizer is None:
+        rng = np.random.default_rng(0)
+        text = [format_prompt("pick up the object", rng.integers(0, 256, 17)) for _ in range(50)]
+        tokenizer = str(train_tiny_sentencepiece(Path(tempfile.mkdtemp()) / "tok", text))
+    input_t, output_t = build_transforms(identity_norm_stats(), cfg.model, tokenizer)
+    return Policy(model, params, input_transform=input_t, output_transform=output_t,
+                  num_steps=num_steps, metadata={"config": cfg.name})  # fmt: skip
