@@ -55,7 +55,7 @@ def count(
     patch = vit.patch_size
     img_tokens = (cfg.image_size[0] // patch) * (cfg.image_size[1] // patch)
     if num_images is None:
-        num_images = 3 + (cfg.method in ("pi05_pano", "pi05_stacked_pano"))
+        num_images = cfg.num_prefix_images
     prompt = cfg.max_token_len if prompt_tokens is None else prompt_tokens
     t_prefix = num_images * img_tokens + prompt
     t_pano = cfg.num_pano_tokens if cfg.uses_pano_expert else 0
@@ -67,7 +67,7 @@ def count(
     siglip_fwd = num_images * (
         2 * vit_params * img_tokens + vit.depth * 4 * img_tokens**2 * vit.width
     )
-    if cfg.method == "panovla_siglip":
+    if cfg.pano_features == "siglip":  # SigLIP also encodes the ERP's two halves
         siglip_fwd += 2 * (2 * vit_params * img_tokens + vit.depth * 4 * img_tokens**2 * vit.width)
 
     depth = experts[0].depth

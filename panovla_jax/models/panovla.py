@@ -33,21 +33,36 @@ from panovla_jax import embodiment, spherical
 from panovla_jax.models import gemma, pano_encoder, siglip
 from panovla_jax.models.observation import Observation, fake_observation
 
-METHODS = ("pi05", "pi05_pano", "pi05_stacked_pano", "panovla", "panovla_siglip")
-# Methods that feed the panorama through a dedicated panorama expert (a third block).
-PANO_EXPERT_METHODS = ("panovla", "panovla_siglip")
+# The paper's five methods as presets of two orthogonal choices, which the model and the FLOP
+# counter (models/flops.py) read instead of the method's name:
+#   pano_route     how the panorama reaches the model: "none"; "extra_image" (resized with
+#                  padding, a fourth SigLIP image of the VLM); "stacked_image" (the stacked
+#                  panorama views, likewise a fourth image); "expert" (a dedicated panorama
+#                  expert, the third block, fed by the token adapter)
+#   pano_features  what feeds the adapter on the "expert" route: "ours" (the panorama encoder)
+#                  or "siglip" (SigLIP on the ERP's two square halves); None elsewhere
+METHOD_PRESETS: dict[str, tuple[str, str | None]] = {
+    "pi05": ("none", None),
+    "pi05_pano": ("extra_image", None),
+    "pi05_stacked_pano": ("stacked_image", None),
+    "panovla": ("expert", "ours"),
+    "panovla_siglip": ("expert", "siglip"),
+}
+METHODS = tuple(METHOD_PRESETS)
+# Routes that add the panorama to the VLM's images.
+IMAGE_ROUTES = ("extra_image", "stacked_image")
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Architecture of one model; `method` picks which of the paper's rows it is."""
 
-    method: str = "panovla"  # one of METHODS
+    method: str = "panovla"  # one of METHODS: a preset of pano_route and pano_features
     vlm_variant: str = "gemma_2b"  # gemma.VARIANTS name of the VLM expert
     action_expert_variant: str = "gemma_300m"  # gemma.VARIANTS name of the action expert
     pano_expert_variant: str = "pano_100m"  # gemma.VARIANTS name of the panorama expert
     siglip_variant: str = "So400m/14"  # siglip variant for the local views
-    pano_encoder_variant: str = "base"  # pano_encoder variant (panovla only)
+    pano_encoder_variant: str = "base"  # pano_encoder variant (pano_features "ours" only)
     vocab_size: int = gemma.PALIGEMMA_VOCAB_SIZE  # token vocabulary of the VLM embedder
     action_dim: int = 32  # padded action/state width, as in the public π0.5
     real_action_dim: int = embodiment.ACTION_DIM  # leading dims that carry data (17)
@@ -82,8 +97,24 @@ class ModelConfig:
             )
 
     @property
+    def pano_route(self) -> str:
+        """How the panorama reaches the model (see METHOD_PRESETS)."""
+        return METHOD_PRESETS[self.method][0]
+
+    @property
+    def pano_features(self) -> str | None:
+        """What feeds the panorama expert: "ours", "siglip", or None without one."""
+        return METHOD_PRESETS[self.method][1]
+
+    @property
     def uses_pano_expert(self) -> bool:
-        return self.method in PANO_EXPERT_METHODS
+        return self.pano_route == "expert"
+
+    @property
+    def num_prefix_images(self) -> int:
+        """Images SigLIP encodes for the VLM: the local views, plus the panorama on an image
+        route."""
+        return len(embodiment.LOCAL_CAMERAS) + (self.pano_route in IMAGE_ROUTES)
 
     @property
     def num_pano_tokens(self) -> int:
@@ -166,7 +197,8 @@ class PaliGemma(nn.Module):
 
 
 class PanoVLA(nn.Module):
-    """All five methods; `config.method` decides which blocks exist and what feeds them."""
+    """All five methods; the config's pano_route and pano_features decide which blocks exist
+    and what feeds them."""
 
     config: ModelConfig
     unroll_layers: bool = False  # see PaliGemma
@@ -180,7 +212,7 @@ class PanoVLA(nn.Module):
         self.action_out_proj = nn.Dense(cfg.action_dim)
         self.time_mlp_in = nn.Dense(action_width)
         self.time_mlp_out = nn.Dense(action_width)
-        if cfg.method == "panovla":
+        if cfg.pano_features == "ours":
             self.pano_encoder = pano_encoder.PanoEncoder(
                 pano_encoder.get_config(cfg.pano_encoder_variant)
             )
@@ -201,10 +233,10 @@ class PanoVLA(nn.Module):
         cfg = self.config
         images = [obs.images[c] for c in embodiment.LOCAL_CAMERAS]
         masks = [obs.image_masks[c] for c in embodiment.LOCAL_CAMERAS]
-        if cfg.method == "pi05_pano":
+        if cfg.pano_route == "extra_image":
             images.append(resize_with_pad(obs.pano, *cfg.image_size))
             masks.append(obs.pano_mask)
-        elif cfg.method == "pi05_stacked_pano":
+        elif cfg.pano_route == "stacked_image":
             view_h, view_w = cfg.image_size
             stacked = jax.vmap(lambda e: spherical.stacked_pano(e, view_h, view_w, xp=jnp))(
                 obs.pano
@@ -229,7 +261,7 @@ class PanoVLA(nn.Module):
     def embed_pano(self, obs: Observation):
         """→ tokens [b, N_p, d_pano], input_mask [b, N_p], ar_mask [N_p] (PanoVLA only)."""
         cfg = self.config
-        if cfg.method == "panovla":
+        if cfg.pano_features == "ours":
             features, _ = self.pano_encoder(obs.pano)  # [b, hf, wf, c]
         else:
             # SigLIP as the panorama encoder: the ERP's two square halves side by side.
