@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-import typing
 
 import jax
 import numpy as np
@@ -27,25 +26,10 @@ from tqdm import tqdm
 from data_pipeline.schema import Episode
 from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
-from sim.env import MujocoEnv, make_renderer
+from sim.cameras import Cameras, frame_poses
+from sim.env import MujocoEnv
 from sim.experts import ArmIK, make_expert, run_episode
 from sim.tasks import TASKS, get_task
-
-
-class FramePoses(typing.NamedTuple):
-    """The poses the renderer reads from one frame's state (a pytree of arrays)."""
-
-    geom_xpos: np.ndarray  # [ngeom, 3]
-    geom_xmat: np.ndarray  # [ngeom, 9]
-    cam_xpos: np.ndarray  # [ncam, 3]
-    cam_xmat: np.ndarray  # [ncam, 9]
-    site_xpos: np.ndarray  # [nsite, 3]
-    site_xmat: np.ndarray  # [nsite, 9]
-
-
-def frame_poses(data) -> FramePoses:
-    """Copy of the render-relevant poses of an ``MjData`` (float32)."""
-    return FramePoses(*(np.array(getattr(data, f), np.float32) for f in FramePoses._fields))
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -84,11 +68,7 @@ class Collector:
         self.task = get_task(task_name)
         self.env = MujocoEnv(task_name, max_steps=max_steps)
         self.expert = make_expert(self.env, ArmIK())
-        renderer = make_renderer(
-            self.env.model, self.env.sim.geom_class, image_size, pano_height,
-            embodiment.LOCAL_CAMERAS,
-        )  # fmt: skip
-        self._render = jax.jit(renderer.render)
+        self.cameras = Cameras(self.env.model, self.env.sim.geom_class, image_size, pano_height)
 
     def attempt(self, key, setting: str) -> dict:
         """One expert rollout (``run_episode``'s record, with the poses of every frame)."""
@@ -103,7 +83,7 @@ class Collector:
         pano, depth, seg = [], [], []
         poses = rollout["frames"]
         for frame in poses:
-            out = jax.device_get(self._render(frame))
+            out = self.cameras.render(frame)
             for cam in embodiment.LOCAL_CAMERAS:
                 images[cam].append(out[cam]["rgb"])
             p = out[embodiment.PANO_CAMERA]

@@ -6,13 +6,13 @@
 ``walk_reach``, ``tour``, ``reach_far``, ``grasp``, ``all``, or "+"-joined segments, see
 ``panovla_jax.teleop.synthetic``; ``--noise``/``--dropout`` add faults). The recording is replayed
 as fast as possible (or ``--realtime``) through the 25 Hz teleoperation loop; each command (the
-17-D action) drives plain MuJoCo — the robot alone on a floor, or a task scene with ``--task``
-— with arm position targets, gripper controls and the robot-frame base velocity rotated into
-world rates. The episode (state, action, local camera views and ERP panorama ray-cast by
-``sim.render``) is written with the data pipeline's writer to DIR/dataset (``--no-record`` to
-skip). Always written: DIR/replay.png (top view of operator and robot paths, gripper tracking
-error, base command and mode, joint-limit margins) and DIR/replay_summary.json; with
-``--video``, DIR/replay.mp4: operator skeleton beside the robot, top and side views, with the
+17-D action) drives plain MuJoCo (``sim.env.MujocoEnv``) — the robot alone on a floor, or a task
+scene with ``--task`` — with arm position targets, gripper controls and the robot-frame base
+velocity rotated into world rates. The episode (state, action, local camera views and ERP panorama
+ray-cast by ``sim.cameras``) is written with the data pipeline's writer to DIR/dataset
+(``--no-record`` to skip). Always written: DIR/replay.png (top view of operator and robot paths,
+gripper tracking error, base command and mode, joint-limit margins) and DIR/replay_summary.json;
+with ``--video``, DIR/replay.mp4: operator skeleton beside the robot, top and side views, with the
 scaled hand targets marked — what a person looks at to judge the retargeting.
 """
 
@@ -23,16 +23,14 @@ import dataclasses
 import json
 import sys
 import time
+import typing
 from pathlib import Path
-from typing import NamedTuple
 
-import mujoco
 import numpy as np
 from tqdm import tqdm
 
 from panovla_jax import embodiment
 from panovla_jax.robot import mjcf as robot_mjcf
-from panovla_jax.robot import robot_model
 from panovla_jax.teleop import body as body_mod
 from panovla_jax.teleop import rotations as fr
 from panovla_jax.teleop import stream as st
@@ -46,55 +44,15 @@ from panovla_jax.teleop.controller import (
     WholeBodyCommand,
 )
 
-
-class RobotSim:
-    """The robot alone on a floor (plain MuJoCo), with the simulator's action semantics."""
-
-    def __init__(self):
-        self.model = robot_model()
-        self.data = mujoco.MjData(self.model)
-        self.substeps = robot_mjcf.CONTROL_SUBSTEPS
-        self._arm_act = np.array([self.model.actuator(n).id for n in embodiment.ARM_JOINTS])
-        self._grip_act = np.array([self.model.actuator(n).id for n in embodiment.GRIPPER_ACTUATORS])
-        self._base_act = np.array([self.model.actuator(n).id for n in embodiment.BASE_ACTUATORS])
-        self._arm_q = np.array([self.model.joint(n).qposadr[0] for n in embodiment.ARM_JOINTS])
-        self._base_q = np.array([self.model.joint(n).qposadr[0] for n in embodiment.BASE_JOINTS])
-        self.start_pose = np.zeros(3)
-        self.geom_class = None
-        self.instruction = "teleoperation replay"
-        self.setting = "front"
-        self.reset()
-
-    def reset(self) -> None:
-        mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = robot_mjcf.home_qpos(self.model)
-        self.data.ctrl[:] = robot_mjcf.home_ctrl(self.model)
-        mujoco.mj_forward(self.model, self.data)
-
-    def step(self, action: np.ndarray) -> None:
-        """One control period of the 17-D action (absolute, ``embodiment.ACTION``)."""
-        a = embodiment.clip_action(action)
-        self.data.ctrl[self._arm_act] = a[embodiment.ACTION.arm]
-        self.data.ctrl[self._grip_act] = a[embodiment.ACTION.gripper]
-        v = a[embodiment.ACTION.base].astype(np.float64)
-        for _ in range(self.substeps):
-            yaw = self.data.qpos[self._base_q[2]]
-            self.data.ctrl[self._base_act] = [*(fr.rot_2d(yaw) @ v[:2]), v[2]]
-            mujoco.mj_step(self.model, self.data)
-
-    def state(self) -> np.ndarray:
-        """[17] embodiment.STATE: arm joints, applied gripper commands, base pose from start."""
-        s = np.zeros(embodiment.STATE_DIM, np.float32)
-        s[embodiment.STATE.arm] = self.data.qpos[self._arm_q]
-        s[embodiment.STATE.gripper] = self.data.ctrl[self._grip_act]
-        s[embodiment.STATE.base] = self.data.qpos[self._base_q]
-        return s
+if typing.TYPE_CHECKING:  # the cameras (jax, the ray caster) load only when a replay records
+    from sim.cameras import Cameras
 
 
-class TaskSim:
-    """A task scene of ``sim.env.MujocoEnv`` behind the same interface as :class:`RobotSim`."""
+class ReplaySim:
+    """The simulator the replay drives: ``sim.env.MujocoEnv`` of a task scene, or of the robot
+    alone on a floor (``task`` None), with the simulator's action and state semantics."""
 
-    def __init__(self, task: str, seed: int):
+    def __init__(self, task: str | None = None, seed: int = 0):
         from sim.env import MujocoEnv
 
         self.env = MujocoEnv(task)
@@ -102,13 +60,16 @@ class TaskSim:
         self.model, self.data = self.env.model, self.env.data
         self.start_pose = np.asarray(self.env.start_pose, np.float64)
         self.geom_class = self.env.sim.geom_class
-        self.instruction = self.env.instruction
-        self.setting = self.env.setting
+        # The recorder's episode fields; a bare-robot replay names itself.
+        self.instruction = self.env.instruction or "teleoperation replay"
+        self.setting = self.env.setting or "front"
 
     def step(self, action: np.ndarray) -> None:
+        """One control period of the 17-D action (absolute, ``embodiment.ACTION``)."""
         self.env.step(action)
 
     def state(self) -> np.ndarray:
+        """[17] embodiment.STATE: arm joints, applied gripper commands, base pose from start."""
         return np.asarray(self.env.obs()["state"], np.float32)
 
 
@@ -118,44 +79,6 @@ def episode_frame(sim, points: np.ndarray) -> np.ndarray:
     out = np.array(points, dtype=np.float64)
     out[..., :2] = (out[..., :2] - [x0, y0]) @ fr.rot_2d(th0)
     return out
-
-
-class _Poses(NamedTuple):
-    """The parts of the simulator state the ray caster reads (a jit-able pytree)."""
-
-    geom_xpos: np.ndarray
-    geom_xmat: np.ndarray
-    cam_xpos: np.ndarray
-    cam_xmat: np.ndarray
-    site_xpos: np.ndarray
-    site_xmat: np.ndarray
-
-
-class Cameras:
-    """Local views and the ERP panorama of the simulated robot, via ``sim.render``."""
-
-    def __init__(self, sim, image_size: int, pano_height: int):
-        import jax
-
-        from sim.env import make_renderer
-
-        self.renderer = make_renderer(
-            sim.model, sim.geom_class, image_size, pano_height, embodiment.LOCAL_CAMERAS
-        )
-        self._render = jax.jit(self.renderer.render)
-
-    def capture(self, data: mujoco.MjData) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        poses = _Poses(
-            data.geom_xpos.copy(),
-            data.geom_xmat.copy(),
-            data.cam_xpos.copy(),
-            data.cam_xmat.copy(),
-            data.site_xpos.copy(),
-            data.site_xmat.copy(),
-        )
-        out = self._render(poses)
-        images = {c: np.asarray(out[c]["rgb"]) for c in embodiment.LOCAL_CAMERAS}
-        return images, np.asarray(out[embodiment.PANO_CAMERA]["rgb"])
 
 
 @dataclasses.dataclass
@@ -200,7 +123,7 @@ def replay(
     appended with the state before the action and the cameras' frames.
     """
     config = config or TeleopConfig()
-    sim = sim or (TaskSim(task, seed) if task else RobotSim())
+    sim = sim or ReplaySim(task, seed)
     controller = TeleopController(sim.model, config)
     source = st.RecordedSource(recording, realtime=realtime)
     site_ids = [sim.model.site(s).id for s in embodiment.GRIPPER_SITES]
@@ -465,7 +388,7 @@ def main(argv=None) -> int:
     except (FileNotFoundError, st.StreamFormatError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    sim = TaskSim(args.task, args.seed) if args.task else RobotSim()
+    sim = ReplaySim(args.task, args.seed)
     recorder = cameras = writer = None
     if not args.no_record:
         from data_pipeline.schema import Episode
@@ -478,7 +401,9 @@ def main(argv=None) -> int:
             task=args.task or "teleop_replay",
             spatial_setting=sim.setting,
         )
-        cameras = Cameras(sim, args.image_size, args.pano_height)
+        from sim.cameras import Cameras
+
+        cameras = Cameras(sim.model, sim.geom_class, args.image_size, args.pano_height)
     log = replay(
         rec, sim=sim, realtime=args.realtime, recorder=recorder, cameras=cameras, progress=True
     )

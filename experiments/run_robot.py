@@ -28,7 +28,6 @@ import logging
 import sys
 import time
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -50,17 +49,12 @@ class SimAdapter:
         image_size: int,
         pano_height: int,
     ):
-        from experiments.collect import frame_poses
-        from sim.env import MujocoEnv, make_renderer
+        from sim.cameras import Cameras
+        from sim.env import MujocoEnv
 
         self.env = MujocoEnv(task, setting=setting, max_steps=max_steps)
         self._setting, self._seed = setting, seed
-        renderer = make_renderer(
-            self.env.model, self.env.sim.geom_class, image_size, pano_height,
-            embodiment.LOCAL_CAMERAS,
-        )  # fmt: skip
-        self._render = jax.jit(renderer.render)
-        self._poses = frame_poses
+        self.cameras = Cameras(self.env.model, self.env.sim.geom_class, image_size, pano_height)
 
     def reset(self) -> str:
         """Start the episode; returns its instruction."""
@@ -68,12 +62,8 @@ class SimAdapter:
         return self.env.instruction
 
     def read_observation(self) -> dict:
-        frames = jax.device_get(self._render(self._poses(self.env.data)))
-        return {
-            "images": {c: np.asarray(frames[c]["rgb"]) for c in embodiment.LOCAL_CAMERAS},
-            "pano": np.asarray(frames[embodiment.PANO_CAMERA]["rgb"]),
-            "state": self.env.obs()["state"],
-        }
+        images, pano = self.cameras.capture(self.env.data)
+        return {"images": images, "pano": pano, "state": self.env.obs()["state"]}
 
     def apply(self, action: np.ndarray) -> None:
         self.env.step(action)  # clips into the robot's limits itself

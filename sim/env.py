@@ -1,5 +1,7 @@
 """The simulated tasks as environments: batched MJX (:class:`Env`) and single plain MuJoCo
 (:class:`MujocoEnv`), with the same task logic, action semantics and reset distribution.
+``MujocoEnv(None)`` is the robot alone on a floor with the same action and state semantics and
+no task (teleoperation replay drives it).
 
 Action (``embodiment.ACTION``, absolute, 25 Hz): 12 arm joint position targets, 2 binary gripper
 commands (1 = closed), base velocity (v_x, v_y, ω) in the ROBOT frame. Actions are clipped into
@@ -25,6 +27,8 @@ Shapes: ``n`` envs, ``k`` stages.
 from __future__ import annotations
 
 import functools
+import sys
+import types
 from collections.abc import Sequence
 
 import jax
@@ -36,6 +40,7 @@ from mujoco import mjx
 
 from panovla_jax import embodiment
 from panovla_jax.robot import mjcf as robot_mjcf
+from panovla_jax.robot import robot_model
 from sim import scene
 from sim.render import CameraSpec, Renderer
 from sim.tasks import get_task
@@ -51,15 +56,32 @@ def _wrap(angle, xp):
     return xp.arctan2(xp.sin(angle), xp.cos(angle))
 
 
-class TaskSim:
-    """Everything both envs share about one task: model, name lookups, reset and action logic."""
+# What SceneIndex.build reads of a task, for the task-free robot: nothing tracked, no layout.
+_NO_TASK = types.SimpleNamespace(name="robot", tracked_bodies=(), tracked_joints=())
+_NO_LAYOUT = {"qpos": {}, "mocap": {}}
 
-    def __init__(self, task: Task, *, setting: str | None, max_steps: int | None):
+
+class TaskSim:
+    """Everything both envs share about one task: model, name lookups, reset and action logic.
+
+    ``task`` None is the robot alone on a floor (``panovla_jax.robot.robot_model``): the same
+    action and state logic, no stages, no episode limit unless ``max_steps`` sets one.
+    """
+
+    def __init__(self, task: Task | None, *, setting: str | None, max_steps: int | None):
         self.task = task
-        self.model = _compiled_model(task.name)
-        self.index = SceneIndex.build(self.model, task, layout_structure(task))
+        if task is None:
+            if setting is not None:
+                raise ValueError(f"setting {setting!r} needs a task")
+            self.model = robot_model()
+            self.index = SceneIndex.build(self.model, _NO_TASK, _NO_LAYOUT)
+        else:
+            self.model = _compiled_model(task.name)
+            self.index = SceneIndex.build(self.model, task, layout_structure(task))
         self.fixed_setting = None if setting is None else task.setting_index(setting)
-        self.max_steps = int(task.max_steps if max_steps is None else max_steps)
+        if max_steps is None:
+            max_steps = sys.maxsize if task is None else task.max_steps
+        self.max_steps = int(max_steps)
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         self.substeps = round(embodiment.CONTROL_DT / self.model.opt.timestep)
@@ -75,7 +97,8 @@ class TaskSim:
         mocap_bodies = mocap_bodies[np.argsort(self.model.body_mocapid[mocap_bodies])]
         self.mocap_pos0 = np.array(self.model.body_pos[mocap_bodies]).reshape(-1, 3)
         self.mocap_quat0 = np.array(self.model.body_quat[mocap_bodies]).reshape(-1, 4)
-        self.geom_class = scene.geom_classes(self.model)  # [ngeom] uint8
+        # [ngeom] uint8; the bare robot has no scene classes (the renderer's default applies).
+        self.geom_class = None if task is None else scene.geom_classes(self.model)
 
     # ---- reset ---------------------------------------------------------------------------
     def draw(self, key: jax.Array, setting: jax.Array | int | None = None):
@@ -127,6 +150,8 @@ class TaskSim:
 
     def progress(self, data, stages, memory, layout, xp=np):
         """(stages [k], memory, mocap_pos [nmocap, 3]) after a step of one env."""
+        if self.task is None:
+            return stages, memory, data.mocap_pos
         view = self.index.view(data)
         memory = self.task.update_memory(memory, view, layout, xp)
         stages = self.task.stage_flags(stages, view, memory, layout, xp)
@@ -313,14 +338,20 @@ class MujocoEnv:
     Layout), ``memory``, ``stages`` [k] bool, ``stage_frames`` [k] int (first control step at
     which each stage was complete, -1 if not yet), ``t``, ``success``, ``done``, ``setting``
     (name), ``instruction``, ``start_pose`` [3].
+
+    ``task_name`` None: the robot alone on a floor, reset to its home pose at the origin (no
+    stages: never ``success``; ``setting`` and ``instruction`` are None).
     """
 
-    def __init__(self, task_name: str, *, setting: str | None = None, max_steps: int | None = None):
-        self.sim = TaskSim(get_task(task_name), setting=setting, max_steps=max_steps)
+    def __init__(
+        self, task_name: str | None, *, setting: str | None = None, max_steps: int | None = None
+    ):
+        task = None if task_name is None else get_task(task_name)
+        self.sim = TaskSim(task, setting=setting, max_steps=max_steps)
         self.task = self.sim.task
         self.model = self.sim.model
         self.data = mujoco.MjData(self.model)
-        self._draw = _jitted_draw(task_name)
+        self._draw = None if task is None else _jitted_draw(task_name)
         self.index = self.sim.index
         self.layout = None
 
@@ -330,6 +361,8 @@ class MujocoEnv:
         An int seed stands for ``jax.random.key(seed)``. ``setting`` overrides the env's spatial
         setting for this episode. Returns the observation dict.
         """
+        if self.task is None:
+            return self._reset_robot()
         if isinstance(key, int | np.integer):
             key = jax.random.key(int(key))
         if setting is not None:
@@ -354,6 +387,21 @@ class MujocoEnv:
         self.stage_frames = np.full(len(self.task.stages), -1, np.int64)
         self.t = 0
         self._progress()
+        return self.obs()
+
+    def _reset_robot(self) -> dict:
+        """The task-free reset: home pose at the origin, nothing drawn."""
+        self.layout = {"base": np.zeros(3), **_NO_LAYOUT}
+        self.setting_index, self.setting, self.instruction = -1, None, None
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = self.sim.qpos0
+        self.data.ctrl[:] = self.sim.ctrl0
+        mujoco.mj_forward(self.model, self.data)
+        self.start_pose = np.zeros(3)
+        self.memory = {}
+        self.stages = np.zeros(0, bool)
+        self.stage_frames = np.zeros(0, np.int64)
+        self.t = 0
         return self.obs()
 
     def step(self, action) -> dict:
@@ -394,7 +442,7 @@ class MujocoEnv:
 
     @property
     def success(self) -> bool:
-        return bool(self.stages.all())
+        return self.task is not None and bool(self.stages.all())
 
     @property
     def done(self) -> bool:
