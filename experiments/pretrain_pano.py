@@ -6,11 +6,17 @@ DIR is a dataset written by `experiments.collect` (its frames carry ground-truth
 and `pano_seg` extras). Losses are weighted by cos(latitude) so the stretched poles of the ERP
 do not dominate. The saved encoder is what `panovla` configs load frozen (`pano_encoder=DIR`).
 Writes `<out>/encoder.json` (metrics), `<out>/params` and `<out>/predictions.png`.
+
+Training uses the policy trainer's parts: its optimizer (AdamW, clip, warmup then constant lr),
+train state and checkpoints. `<out>` is a run directory (`run.json`, `checkpoints/<step>`, a
+step every `--save-every` steps): rerunning the same command resumes from the newest step (a
+larger `--steps` trains on), another run's `<out>` is refused unless `--overwrite`.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -25,6 +31,10 @@ from tqdm import tqdm
 from data_pipeline import Dataset
 from panovla_jax.models import pano_encoder
 from panovla_jax.models import pano_encoder_checkpoint as enc_ckpt
+from panovla_jax.training import checkpoint, train_state
+from panovla_jax.training.optimizer import OptimizerConfig, make_optimizer
+
+CHECKPOINTS = "checkpoints"  # the pretraining's own train-state checkpoints, beside params/
 
 
 def load_frames(roots, pano_size, max_frames: int, seed: int):
@@ -79,35 +89,83 @@ def train(
     lr: float,
     seed: int,
     progress: bool = True,
+    run_dir: Path | None = None,
+    save_every: int = 100,
+    overwrite: bool = False,
+    run_config: dict | None = None,
 ):
+    """Pretrain with the trainer's optimizer (``training.optimizer``, warmup then constant lr),
+    train state and checkpoints: with ``run_dir`` a step is saved every ``save_every`` steps
+    and at the end under ``<run_dir>/checkpoints``, and a rerun of the same run (same
+    ``run_config``) resumes from the newest one. Batches are drawn per step from
+    ``(seed, step)``, so a resumed run sees the batches an uninterrupted one would.
+
+    Returns (params, history, held-out metrics, encoder).
+    """
     cfg = pano_encoder.get_config(variant)
     enc = pano_encoder.PanoEncoder(cfg)
     n_eval = max(1, len(erp) // 10)
     train_idx = np.arange(n_eval, len(erp))
-    params = jax.jit(enc.init)(jax.random.key(seed), jnp.asarray(erp[:1]))["params"]
-    opt = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, min(100, steps // 10), steps))
-    opt_state = opt.init(params)
+    optimizer = make_optimizer(OptimizerConfig(peak_lr=lr, warmup_steps=min(100, steps // 10)))
+
+    def create(rng_data):
+        init_rng, state_rng = jax.random.split(jax.random.wrap_key_data(rng_data))
+        params = enc.init(init_rng, jnp.asarray(erp[:1]))["params"]
+        return train_state.create(params, optimizer, jax.random.key_data(state_rng))
+
+    rng_data = jax.random.key_data(jax.random.key(seed))
+    state, history, mngr, start = None, [], None, None
+    if run_dir is not None:
+        config_json = json.dumps(run_config or {}, sort_keys=True)
+        resuming = checkpoint.claim_run_dir(run_dir, config_json, overwrite=overwrite)
+        mngr = checkpoint.manager(run_dir / CHECKPOINTS, keep=1, async_save=False)
+        start = checkpoint.latest_step(run_dir / CHECKPOINTS) if resuming else None
+    if start is not None:
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        abstract = jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=device),
+            jax.eval_shape(create, rng_data),
+        )
+        params, opt_state, meta = checkpoint.restore(
+            mngr, start, abstract.params, abstract.opt_state
+        )
+        fresh = jax.jit(create)(rng_data)
+        state = fresh.replace(
+            step=jnp.asarray(meta["step"], jnp.int32), trainable=params, opt_state=opt_state
+        )
+        history = list(meta["history"])
+        print(f"resumed {run_dir} at step {start}", flush=True)
+    else:
+        state = jax.jit(create)(rng_data)
 
     def loss_fn(params, x, s, d, v):
         _, aux = enc.apply({"params": params}, x)
         return pano_encoder.pano_pretrain_loss(aux, s, d, v)
 
     @jax.jit
-    def step(params, opt_state, x, s, d, v):
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, x, s, d, v)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
+    def step_fn(state, x, s, d, v):
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.trainable, x, s, d, v)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
+        trainable = optax.apply_updates(state.trainable, updates)
+        return state.replace(step=state.step + 1, trainable=trainable, opt_state=opt_state), metrics
 
     evaluate = jax.jit(lambda p, x, s, d, v: loss_fn(p, x, s, d, v)[1])
-    rng = np.random.default_rng(seed)
-    history = []
-    for i in tqdm(range(steps), desc="pretrain_pano", disable=not progress):
-        idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=False)
-        params, opt_state, metrics = step(
-            params, opt_state, erp[idx], seg[idx], depth[idx], valid[idx]
-        )
-        if i == 0 or (i + 1) % max(1, steps // 10) == 0:
-            history.append({"step": i + 1, **{k: float(v) for k, v in metrics.items()}})
+    first = int(state.step)
+    try:
+        for i in tqdm(range(first, steps), desc="pretrain_pano", disable=not progress):
+            rng = np.random.default_rng([seed, i])
+            idx = rng.choice(train_idx, size=min(batch, len(train_idx)), replace=False)
+            state, metrics = step_fn(state, erp[idx], seg[idx], depth[idx], valid[idx])
+            if i == 0 or (i + 1) % max(1, steps // 10) == 0:
+                history.append({"step": i + 1, **{k: float(v) for k, v in metrics.items()}})
+            if mngr is not None and ((i + 1) % save_every == 0 or i + 1 == steps):
+                meta = {"step": i + 1, "config": run_config, "history": history}
+                checkpoint.save(mngr, i + 1, state.params, state.opt_state, meta)
+    finally:
+        if mngr is not None:
+            mngr.wait_until_finished()
+            mngr.close()
+    params = state.params
     ev = evaluate(params, erp[:n_eval], seg[:n_eval], depth[:n_eval], valid[:n_eval])
     return params, history, {k: float(v) for k, v in ev.items()}, enc
 
@@ -158,7 +216,11 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--max-frames", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-every", type=int, default=100, help="steps between checkpoints")
+    p.add_argument("--overwrite", action="store_true", help="replace --out of another run")
     args = p.parse_args(argv)
+    if args.steps < 1 or args.save_every < 1:
+        p.error("--steps and --save-every must be >= 1")
     for root in args.data:
         if not (Path(root) / "manifest.json").exists():
             print(f"error: {root} is not a dataset (no manifest.json)", file=sys.stderr)
@@ -176,17 +238,37 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"{len(erp)} ERP frames at {size[0]}x{size[1]} loaded in {time.time() - t0:.1f}s")
-    params, history, metrics, enc = train(
-        erp,
-        seg,
-        depth,
-        valid,
-        variant=args.variant,
-        steps=args.steps,
-        batch=args.batch,
-        lr=args.lr,
-        seed=args.seed,
-    )
+    # What defines the run (its fingerprint): a rerun with these resumes, --steps may grow.
+    run_config = {
+        "variant": args.variant,
+        "pano_size": list(size),
+        "batch": args.batch,
+        "lr": args.lr,
+        "warmup_steps": min(100, args.steps // 10),  # train()'s warmup: part of the run
+        "max_frames": args.max_frames,
+        "seed": args.seed,
+        "data": [str(d) for d in args.data],
+    }
+    out = Path(args.out)
+    try:
+        params, history, metrics, enc = train(
+            erp,
+            seg,
+            depth,
+            valid,
+            variant=args.variant,
+            steps=args.steps,
+            batch=args.batch,
+            lr=args.lr,
+            seed=args.seed,
+            run_dir=out,
+            save_every=args.save_every,
+            overwrite=args.overwrite,
+            run_config=run_config,
+        )
+    except checkpoint.RunMismatchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     meta = {
         "variant": args.variant,
         "pano_size": list(size),
@@ -195,7 +277,6 @@ def main(argv=None) -> int:
         "eval": metrics,
         "data": [str(d) for d in args.data],
     }
-    out = Path(args.out)
     enc_ckpt.save(out, params, meta)
     prediction_sheet(enc, params, erp, seg, depth, out / "predictions.png")
     print(f"held-out: {metrics}")

@@ -85,3 +85,26 @@ def test_bad_inputs_are_named(tmp_path, dataset, capsys):
     assert "huge" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="encoder.json"):
         pano_encoder_checkpoint.load(tmp_path)
+
+
+def _pretrain(dataset, out, steps, *extra):
+    flags = "--variant tiny --pano-height 16 --batch 4 --lr 3e-3 --max-frames 60 --save-every 3"
+    return pretrain_pano.main(
+        ["--data", str(dataset), "--out", str(out), "--steps", str(steps), *flags.split(), *extra]
+    )
+
+
+@pytest.mark.timeout(300)
+def test_an_interrupted_pretraining_resumes_where_it_stopped(dataset, tmp_path, capsys):
+    assert _pretrain(dataset, tmp_path / "whole", 8) == 0
+    assert _pretrain(dataset, tmp_path / "split", 4) == 0
+    assert _pretrain(dataset, tmp_path / "split", 8) == 0  # the same run, trained on
+    assert "resumed" in capsys.readouterr().out
+    whole, whole_meta = pano_encoder_checkpoint.load(tmp_path / "whole")
+    split, split_meta = pano_encoder_checkpoint.load(tmp_path / "split")
+    assert split_meta["history"] == whole_meta["history"]
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(split)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    # Another run's directory is refused, not overwritten.
+    assert _pretrain(dataset, tmp_path / "split", 8, "--seed", "1") == 2
+    assert "different run" in capsys.readouterr().err
