@@ -138,8 +138,8 @@ def test_missing_socketcan_interface_names_it_and_the_fix(tmp_path):
 
 def test_piper_arms_state_layout():
     channels = {n: f"piper-{n}-{uuid.uuid4().hex[:6]}" for n in embodiment.ARMS}
-    sims = {"left": SimPiper(channels["left"], start=(0.1, 1.0, -1.0, 0.0, 0.0, 0.0)),
-            "right": SimPiper(channels["right"], start=(-0.1, 1.5, -0.5, 0.0, 0.2, 0.0))}  # fmt: skip
+    starts = {"left": (0.1, 1.0, -1.0, 0.0, 0.0, 0.0), "right": (-0.1, 1.5, -0.5, 0.0, 0.2, 0.0)}
+    sims = {n: SimPiper(channels[n], start=starts[n]) for n in embodiment.ARMS}
     arms = PiperArms({n: PiperArm(n, PiperConfig(CanConfig(c, interface="virtual")))
                       for n, c in channels.items()})  # fmt: skip
     arms.connect()
