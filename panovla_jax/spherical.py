@@ -30,6 +30,7 @@ where ``dual_fisheye_to_erp`` blends them linearly over ``blend_width`` (the sea
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -263,13 +264,19 @@ def dual_fisheye_to_erp(
     fov=DEFAULT_FISHEYE_FOV,
     blend_width=DEFAULT_BLEND_WIDTH,
     xp=np,
+    lenses=None,
 ):
     """The spherical reprojection Π_sph: dual fisheye [2, S, S, C] → ERP [out_h, out_w, C].
 
     Each ERP pixel's ray is projected into both lenses and sampled bilinearly; inside the seam
     band the two samples are blended linearly (see ``_lens0_weight``), outside it the lens that
-    faces the ray is used alone.
+    faces the ray is used alone. With ``lenses`` (two :class:`FisheyeLens`, a real camera's
+    calibration) ``fisheye`` is the two raw lens images ([2, h, w, C], or a pair of [h_k, w_k, C])
+    and ``fov`` is ignored; see :func:`calibrated_dual_fisheye_maps`.
     """
+    if lenses is not None:
+        maps = calibrated_dual_fisheye_maps(lenses, out_h, out_w, blend_width, xp)
+        return remap_dual_fisheye(fisheye, maps, xp)
     _check_fisheye(fov, blend_width)
     fisheye = _as_float(fisheye, xp)
     if fisheye.ndim != 4 or fisheye.shape[0] != 2 or fisheye.shape[1] != fisheye.shape[2]:
@@ -293,3 +300,87 @@ def seam_band_mask(
     _check_fisheye(fov, blend_width)
     w0 = _lens0_weight(erp_rays(out_h, out_w, xp), blend_width, xp)
     return (w0 > 0.0) & (w0 < 1.0)
+
+
+# ------------------------------------------------------------------ calibrated dual fisheye
+#
+# A real dual-fisheye camera deviates from the ideal model above: each lens's image circle has
+# its own centre and radius inside its image (which need not be square), its own field of view,
+# and the back lens is not exactly turned by yaw π. A ``FisheyeLens`` carries one lens's
+# calibration; the equidistant projection is kept (r = radius · angle / (fov / 2)).
+
+
+@dataclasses.dataclass(frozen=True)
+class FisheyeLens:
+    """Calibration of one lens of a dual fisheye (equidistant projection)."""
+
+    centre: tuple[float, float]  # (u, v) px where the optical axis meets the lens image
+    radius: float  # px, image-circle radius: the image radius at angle fov / 2
+    fov: float  # rad, the lens's full field of view
+    rotation: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))  # 3×3, lens → rig
+
+
+def ideal_lenses(size: int, fov=DEFAULT_FISHEYE_FOV) -> tuple[FisheyeLens, FisheyeLens]:
+    """The calibration equivalent to the ideal model: circles filling S×S images, back to back."""
+    c = size / 2.0 - 0.5
+    back = ((-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0))  # yaw π
+    return (
+        FisheyeLens((c, c), size / 2.0, float(fov)),
+        FisheyeLens((c, c), size / 2.0, float(fov), back),
+    )
+
+
+def calibrated_fisheye_rays(lens: FisheyeLens, height: int, width: int, xp=np):
+    """Rig-frame directions of a calibrated lens image's pixel centres.
+
+    Returns (dirs [height, width, 3] unit vectors, valid [height, width] bool: inside the
+    image circle). Rendering a camera's raw frame means sampling a scene along these rays.
+    """
+    u = xp.arange(width, dtype=xp.float32)[None, :] - lens.centre[0]
+    v = xp.arange(height, dtype=xp.float32)[:, None] - lens.centre[1]
+    u, v = u + 0.0 * v, v + 0.0 * u  # both [height, width]
+    radius = xp.sqrt(u * u + v * v)
+    angle = radius * (lens.fov / 2.0) / lens.radius
+    safe = xp.where(radius > 0, radius, 1.0)
+    s = xp.sin(angle)
+    dirs_lens = xp.stack([xp.cos(angle), -s * u / safe, -s * v / safe], axis=-1)
+    rot = xp.asarray(lens.rotation, dtype=xp.float32)
+    return dirs_lens @ rot.T, radius <= lens.radius
+
+
+def calibrated_dual_fisheye_maps(
+    lenses, out_h: int, out_w: int, blend_width=DEFAULT_BLEND_WIDTH, xp=np
+):
+    """Where each ERP pixel samples a calibrated dual fisheye, computed once per calibration.
+
+    Returns (u [2, out_h, out_w], v [2, out_h, out_w]) continuous pixel coordinates in each
+    lens image, and w0 [out_h, out_w], lens 0's blend weight (lens 1 gets 1 − w0). The weight
+    follows ``_lens0_weight`` with each lens's own margin m_k = fov_k / 2 − angle_k, which for
+    the ideal calibration is the same band around x = 0.
+    """
+    if len(lenses) != 2:
+        raise ValueError(f"a dual fisheye has 2 lenses, got {len(lenses)}")
+    _check_fisheye(min(lens.fov for lens in lenses), blend_width)
+    dirs = erp_rays(out_h, out_w, xp)  # [out_h, out_w, 3]
+    us, vs, margins = [], [], []
+    for lens in lenses:
+        rot = xp.asarray(lens.rotation, dtype=xp.float32)
+        d = dirs @ rot  # rig → lens: Rᵀ d
+        a, b, c = d[..., 0], d[..., 1], d[..., 2]
+        rho = xp.sqrt(b * b + c * c)
+        angle = xp.arctan2(rho, a)
+        r = angle * lens.radius / (lens.fov / 2.0)
+        safe = xp.where(rho > 0, rho, 1.0)
+        us.append(lens.centre[0] - b / safe * r)
+        vs.append(lens.centre[1] - c / safe * r)
+        margins.append(lens.fov / 2.0 - angle)
+    w0 = xp.clip(0.5 + (margins[0] - margins[1]) / (2.0 * blend_width), 0.0, 1.0)
+    return xp.stack(us), xp.stack(vs), w0
+
+
+def remap_dual_fisheye(images, maps, xp=np):
+    """Apply ``calibrated_dual_fisheye_maps``: two lens images [h_k, w_k, C] → ERP [H, W, C]."""
+    u, v, w0 = maps
+    samples = [_bilinear(_as_float(images[k], xp), u[k], v[k], wrap_u=False, xp=xp) for k in (0, 1)]
+    w0 = w0[..., None]
+    return w0 * samples[0] + (1.0 - w0) * samples[1]
