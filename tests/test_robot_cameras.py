@@ -81,7 +81,12 @@ def test_calibrated_dual_fisheye_matches_the_direct_erp(tmp_path):
     erp = pano.read().image.astype(np.float64)
     assert erp.shape == (h, 2 * h, 3) and pano.read().image.dtype == np.uint8
     err = np.abs(erp - direct)
-    assert err.mean() < 1.5 and np.percentile(err, 99) < 8.0
+    assert err.mean() < 0.6 and np.percentile(err, 99) < 2.0
+    # The camera's fast path agrees with the library's calibrated reprojection.
+    half = LENS_W
+    raw = grabber.latest()[1].astype(np.float32)
+    lib = spherical.dual_fisheye_to_erp([raw[:, :half], raw[:, half:]], h, 2 * h, lenses=lenses)
+    np.testing.assert_allclose(erp, lib, atol=1.0)
     # The calibration matters: the ideal model of the same frames is far off.
     ideal = spherical.ideal_lenses(LENS_H)
     wrong = DualFisheyeCamera([grabber], ideal, pano_height=h).read().image.astype(np.float64)
