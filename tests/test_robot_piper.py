@@ -111,7 +111,7 @@ def test_enable_times_out_naming_joints():
     )
     arm.connect()
     try:
-        with pytest.raises(faults.StaleDataError, match="no gripper feedback received"):
+        with pytest.raises(faults.StaleDataError, match="no joint feedback received"):
             arm.enable()  # nothing on the other end yet
         sim = _StuckPiper(channel)
         assert _wait(lambda: _fresh(arm))

@@ -153,6 +153,15 @@ class PiperArm:
     def enable(self) -> None:
         """Power the motors in CAN/MOVE J mode; raises unless all six report enabled in time."""
         deadline = self._clock() + self.config.enable_timeout
+        while True:  # the first feedback frames may still be on their way after connect()
+            try:
+                self.joints()
+                self.gripper_opening()
+                break
+            except StaleDataError:
+                if self._clock() > deadline:
+                    raise
+                self._sleep(0.01)
         while True:
             self.sdk.EnableArm(_ALL_MOTORS)
             self._assert_mode()

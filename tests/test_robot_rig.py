@@ -1,0 +1,152 @@
+"""The real robot assembled from a config file, against simulated devices: virtual-bus arms and
+base, image-sequence cameras. One control period end to end, the device check, config errors."""
+
+import json
+import time
+import uuid
+
+import cv2
+import numpy as np
+import pytest
+
+from panovla_jax import embodiment, spherical
+from panovla_jax.robot import faults
+from panovla_jax.robot.cameras import save_fisheye_calibration
+from panovla_jax.robot.rig import check_devices, load_robot, load_robot_config
+from tests.robot_sim_devices import SimPiper, SimRanger
+
+pytest.importorskip("piper_sdk", reason="the 'robot' extra (piper-sdk) is not installed")
+
+
+def _write_rig(tmp_path):
+    tag = uuid.uuid4().hex[:6]
+    channels = {"left": f"L-{tag}", "right": f"R-{tag}", "base": f"B-{tag}"}
+    lens = {"centre": [31.5, 31.5], "radius": 32.0, "fov_deg": 200.0}
+    save_fisheye_calibration(tmp_path / "fisheye.json", [lens, lens])
+    lenses = spherical.ideal_lenses(64)
+    raw = np.concatenate(
+        [np.rint(127 + 100 * spherical.calibrated_fisheye_rays(le, 64, 64)[0]) for le in lenses], 1
+    ).astype(np.uint8)
+    for name in ("pano", *embodiment.LOCAL_CAMERAS):
+        img = raw if name == "pano" else np.full((48, 64, 3), 80, np.uint8)
+        for i in range(3):
+            cv2.imwrite(str(tmp_path / f"{name}_{i:03d}.png"), img)
+    doc = {
+        "format": "panovla-robot",
+        "version": 1,
+        "arms": {a: {"channel": channels[a], "interface": "virtual"} for a in embodiment.ARMS},
+        "base": {"channel": channels["base"], "interface": "virtual"},
+        "cameras": {
+            "pano": {"sources": ["pano_%03d.png"], "calibration": "fisheye.json"},
+            **{n: {"source": f"{n}_%03d.png"} for n in embodiment.LOCAL_CAMERAS},
+            "pano_height": 16,
+            "image_size": [24, 32],
+            "max_age": 30.0,  # the image sequences end at once; their frames must stay usable
+        },
+    }
+    # OpenCV opens sequences relative to the working directory: give it absolute patterns.
+    doc["cameras"]["pano"]["sources"] = [str(tmp_path / "pano_%03d.png")]
+    for n in embodiment.LOCAL_CAMERAS:
+        doc["cameras"][n]["source"] = str(tmp_path / f"{n}_%03d.png")
+    path = tmp_path / "robot.json"
+    path.write_text(json.dumps(doc))
+    return path, channels
+
+
+@pytest.fixture
+def sims(tmp_path):
+    path, channels = _write_rig(tmp_path)
+    devices = {
+        "left": SimPiper(channels["left"]),
+        "right": SimPiper(channels["right"]),
+        "base": SimRanger(channels["base"]),
+    }
+    yield path, devices
+    for d in devices.values():
+        d.stop()
+
+
+def test_check_devices_reports_every_device(sims):
+    path, devices = sims
+    ok, report = check_devices(load_robot_config(path))
+    assert ok, report
+    lines = report.splitlines()
+    assert len(lines) == 4 and lines[1].startswith("ok    right arm")
+    assert lines[0].startswith("ok    left arm") and "q=[+0.000 +1.570 -1.348" in lines[0]
+    assert "0/6 joints enabled" in lines[0]  # checking powers nothing
+    assert lines[2].startswith("ok    base") and "vehicle normal" in lines[2]
+    assert lines[3].startswith("ok    cameras") and "pano 32×16" in lines[3]
+    assert "front 32×24" in lines[3]
+
+
+def test_check_devices_names_what_is_missing(sims, tmp_path):
+    path, devices = sims
+    devices["right"].stop()
+    config = load_robot_config(path)
+    ok, report = check_devices(config, settle=0.2)
+    assert not ok
+    assert "FAIL  right arm" in report and "feedback" in report
+    assert "ok    left arm" in report
+
+
+def test_one_control_period_end_to_end(sims):
+    path, devices = sims
+    robot = load_robot(path)
+    try:
+        assert devices["left"].enabled and devices["right"].enabled
+        obs = robot.read_observation()
+        assert obs["pano"].shape == (16, 32, 3) and obs["images"]["front"].shape == (24, 32, 3)
+        np.testing.assert_allclose(
+            obs["state"][embodiment.STATE.arm], embodiment.ARM_HOME, atol=1e-4
+        )
+        np.testing.assert_allclose(obs["state"][embodiment.STATE.base], 0.0, atol=1e-3)
+        action = np.zeros(embodiment.ACTION_DIM, np.float32)
+        action[embodiment.ACTION.arm] = embodiment.ARM_HOME
+        action[embodiment.ACTION.index("left_joint1_target")] = 0.2
+        action[embodiment.ACTION.index("right_gripper_cmd")] = 1.0
+        action[embodiment.ACTION.index("base_vx")] = 0.3
+        for _ in range(25):
+            robot.apply(action)
+            time.sleep(embodiment.CONTROL_DT)
+        state = robot.read_observation()["state"]
+        assert state[embodiment.STATE.index("left_joint1")] == pytest.approx(0.2, abs=1e-3)
+        assert state[embodiment.STATE.index("right_gripper")] == 1.0
+        assert 0.1 < state[embodiment.STATE.index("base_x")] < 0.35
+        assert devices["base"].last_command()[1][0] == pytest.approx(0.3)
+        assert robot.safe_stop() == []
+        time.sleep(0.05)
+        assert devices["base"].last_command()[1] == (0.0, 0.0, 0.0, 0.0)
+        # A silent arm stops the loop with a fault; the base is stopped by its watchdog.
+        devices["left"].stop()
+        time.sleep(0.2)
+        with pytest.raises(faults.StaleDataError, match="left arm"):
+            robot.apply(action)
+        time.sleep(0.2)
+        assert devices["base"].last_command()[1] == (0.0, 0.0, 0.0, 0.0)
+    finally:
+        robot.close()
+
+
+def test_config_errors_name_file_and_field(tmp_path):
+    path, _ = _write_rig(tmp_path)
+    doc = json.loads(path.read_text())
+    doc["base"]["watchdgo"] = 0.1
+    path.write_text(json.dumps(doc))
+    with pytest.raises(
+        faults.DeviceConfigError, match=r"robot.json: base: unknown field\(s\) \['watchdgo'\]"
+    ):
+        load_robot_config(path)
+    del doc["base"]["watchdgo"]
+    doc["arms"]["left"]["speed_percent"] = 300
+    path.write_text(json.dumps(doc))
+    with pytest.raises(
+        faults.DeviceConfigError, match=r"arms.left.speed_percent must be a number in \[1, 100\]"
+    ):
+        load_robot_config(path)
+    doc["arms"]["left"]["speed_percent"] = 50
+    doc["cameras"]["pano"]["sources"] = []
+    path.write_text(json.dumps(doc))
+    with pytest.raises(faults.DeviceConfigError, match="must list 1 or 2 video sources"):
+        load_robot_config(path)
+    with pytest.raises(faults.DeviceConfigError, match="does not exist"):
+        load_robot_config(tmp_path / "nope.json")
