@@ -28,7 +28,11 @@ def _wait(cond, timeout=2.0):
 def arm_and_sim():
     channel = f"piper-{uuid.uuid4().hex[:8]}"  # the SDK keeps one instance per channel name
     sim = SimPiper(channel)
-    arm = PiperArm("left", PiperConfig(CanConfig(channel, interface="virtual")))
+    # The simulated arm's 200 Hz feedback thread shares 2 loaded cores with the test: a wider
+    # staleness bound than the real arm needs (0.1 s) keeps scheduling gaps from reading as loss.
+    arm = PiperArm(
+        "left", PiperConfig(CanConfig(channel, interface="virtual"), feedback_timeout=0.5)
+    )
     arm.connect()
     yield arm, sim
     sim.stop()
@@ -89,7 +93,7 @@ def test_bus_loss_refuses_commands(arm_and_sim):
     assert _wait(lambda: _fresh(arm))
     arm.enable()
     sim.stop()  # the arm falls silent
-    time.sleep(0.2)
+    time.sleep(arm.config.feedback_timeout + 0.1)
     with pytest.raises(faults.StaleDataError, match="left arm.*feedback is .* old"):
         arm.send_joint_targets(embodiment.PIPER_HOME)
     with pytest.raises(faults.StaleDataError):
@@ -140,8 +144,10 @@ def test_piper_arms_state_layout():
     channels = {n: f"piper-{n}-{uuid.uuid4().hex[:6]}" for n in embodiment.ARMS}
     starts = {"left": (0.1, 1.0, -1.0, 0.0, 0.0, 0.0), "right": (-0.1, 1.5, -0.5, 0.0, 0.2, 0.0)}
     sims = {n: SimPiper(channels[n], start=starts[n]) for n in embodiment.ARMS}
-    arms = PiperArms({n: PiperArm(n, PiperConfig(CanConfig(c, interface="virtual")))
-                      for n, c in channels.items()})  # fmt: skip
+    configs = {
+        n: PiperConfig(CanConfig(c, "virtual"), feedback_timeout=0.5) for n, c in channels.items()
+    }
+    arms = PiperArms({n: PiperArm(n, cfg) for n, cfg in configs.items()})
     arms.connect()
     try:
         assert _wait(lambda: all(_fresh(a) for a in arms.arms.values()))

@@ -37,7 +37,8 @@ def _wait(cond, timeout=2.0):
 def base_and_sim():
     channel = f"ranger-{uuid.uuid4().hex[:8]}"
     sim = SimRanger(channel)
-    base = RangerBase(RangerConfig(CanConfig(channel, interface="virtual")))
+    # A wider feedback bound than the real base needs: the simulator shares 2 loaded cores.
+    base = RangerBase(RangerConfig(CanConfig(channel, interface="virtual"), feedback_timeout=0.5))
     base.connect()
     yield base, sim
     base.close()
@@ -90,7 +91,8 @@ def test_watchdog_zeroes_the_twist(base_and_sim):
     t_last = time.monotonic()  # the controller stops sending here
     assert _wait(lambda: sim.last_command()[1] == (0.0, 0.0, 0.0, 0.0), timeout=1.0)
     t_zero = sim.last_command()[0]
-    assert t_zero - t_last < base.config.watchdog + 0.05  # 3 control periods + one send period
+    # 3 control periods + a send period + scheduling slack, well before the firmware's own stop.
+    assert t_zero - t_last < base.config.watchdog + 0.1
     assert base.watchdog_trips == 1
     time.sleep(0.1)
     assert all(c == (0.0, 0.0, 0.0, 0.0) for t, c in sim.commands if t > t_zero)

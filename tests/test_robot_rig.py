@@ -34,8 +34,12 @@ def _write_rig(tmp_path):
     doc = {
         "format": "panovla-robot",
         "version": 1,
-        "arms": {a: {"channel": channels[a], "interface": "virtual"} for a in embodiment.ARMS},
-        "base": {"channel": channels["base"], "interface": "virtual"},
+        # Wider feedback bounds than the real devices need: the simulators share 2 loaded cores.
+        "arms": {
+            a: {"channel": channels[a], "interface": "virtual", "feedback_timeout": 0.5}
+            for a in embodiment.ARMS
+        },
+        "base": {"channel": channels["base"], "interface": "virtual", "feedback_timeout": 0.5},
         "cameras": {
             "pano": {"sources": ["pano_%03d.png"], "calibration": "fisheye.json"},
             **{n: {"source": f"{n}_%03d.png"} for n in embodiment.LOCAL_CAMERAS},
@@ -118,7 +122,7 @@ def test_one_control_period_end_to_end(sims):
         assert devices["base"].last_command()[1] == (0.0, 0.0, 0.0, 0.0)
         # A silent arm stops the loop with a fault; the base is stopped by its watchdog.
         devices["left"].stop()
-        time.sleep(0.2)
+        time.sleep(0.6)
         with pytest.raises(faults.StaleDataError, match="left arm"):
             robot.apply(action)
         time.sleep(0.2)

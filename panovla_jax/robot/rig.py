@@ -8,7 +8,7 @@ mode). The config file (JSON; paths inside it are relative to the file)::
     {"format": "panovla-robot", "version": 1,
      "arms": {"left":  {"channel": "can_left"},
               "right": {"channel": "can_right", "interface": "socketcan", "speed_percent": 50}},
-     "base": {"channel": "can_base", "watchdog": 0.12},
+     "base": {"channel": "can_base", "watchdog": 0.12, "feedback_timeout": 0.25},
      "cameras": {"pano": {"sources": [0], "calibration": "fisheye.json"},
                  "front": {"source": 2}, "left_wrist": {"source": 4}, "right_wrist": {"source": 6},
                  "pano_height": 256, "image_size": [224, 224], "max_age": 0.1}}
@@ -124,17 +124,23 @@ def parse_robot_config(doc: Any, where: str = "robot config", root: Path = Path(
     arms = {}
     for name in embodiment.ARMS:
         here = f"{where}: arms.{name}"
-        e = _fields(arms_doc[name], here, {"channel"},
-                    {"interface", "bitrate", "speed_percent", "gripper_effort"})  # fmt: skip
+        optional = {"interface", "bitrate", "speed_percent", "gripper_effort", "feedback_timeout"}
+        e = _fields(arms_doc[name], here, {"channel"}, optional)
         arms[name] = PiperConfig(
             can=_can(e, here),
             speed_percent=int(_number(e.get("speed_percent", 50), f"{here}.speed_percent", 1, 100)),
             gripper_effort=_number(e.get("gripper_effort", 1.0), f"{here}.gripper_effort", 0, 5),
+            feedback_timeout=_number(
+                e.get("feedback_timeout", 0.1), f"{here}.feedback_timeout", 0.01, 2.0
+            ),
         )
     here = f"{where}: base"
-    b = _fields(doc["base"], here, {"channel"}, {"interface", "bitrate", "watchdog"})
+    b = _fields(
+        doc["base"], here, {"channel"}, {"interface", "bitrate", "watchdog", "feedback_timeout"}
+    )
     watchdog = _number(b.get("watchdog", 3 * embodiment.CONTROL_DT), f"{here}.watchdog", 0.02, 1.0)
-    base = RangerConfig(can=_can(b, here), watchdog=watchdog)
+    timeout = _number(b.get("feedback_timeout", 0.25), f"{here}.feedback_timeout", 0.02, 2.0)
+    base = RangerConfig(can=_can(b, here), watchdog=watchdog, feedback_timeout=timeout)
     here = f"{where}: cameras"
     c = _fields(doc["cameras"], here, {"pano", *embodiment.LOCAL_CAMERAS},
                 {"pano_height", "image_size", "max_age"})  # fmt: skip
