@@ -162,3 +162,14 @@ def test_piper_arms_state_layout():
         for s in sims.values():
             s.stop()
         arms.close()
+
+
+def test_reconnect_on_the_same_channel(arm_and_sim):
+    """A device check, then the run, in one process: the second arm object gets feedback."""
+    arm, sim = arm_and_sim
+    assert _wait(lambda: _fresh(arm))
+    arm.close()
+    again = PiperArm("left", arm.config)
+    again.connect()
+    time.sleep(arm.config.feedback_timeout + 0.1)
+    np.testing.assert_allclose(again.joints(), embodiment.PIPER_HOME, atol=1e-5)

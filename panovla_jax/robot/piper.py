@@ -118,6 +118,9 @@ class PiperArm:
         cfg = self.config.can
         check_interface(cfg)
         sdk = self._sdk_factory(cfg.channel)
+        if sdk.get_connect_status():  # the SDK's one connection for this channel, reused
+            self._sdk = sdk
+            return
         try:
             sdk.CreateCanBus(
                 cfg.channel, bustype=cfg.interface, expected_bitrate=cfg.bitrate, judge_flag=False
@@ -136,9 +139,10 @@ class PiperArm:
         return self._sdk
 
     def close(self) -> None:
-        if self._sdk is not None:
-            self._sdk.DisconnectPort()
-            self._sdk = None
+        """Stop using the arm. The SDK's connection stays open for the process: the SDK keeps
+        one instance per channel whose reader thread cannot be restarted after a disconnect,
+        so a later :meth:`connect` on the same channel reuses it instead."""
+        self._sdk = None
 
     # -- enable / disable -----------------------------------------------------------------
     def _assert_mode(self) -> None:
