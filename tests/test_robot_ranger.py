@@ -163,3 +163,13 @@ def test_command_encoding_round_trips_through_the_odometry_model(mode, twist):
         radius = abs(twist[0] / twist[2])
         inner = math.atan((embodiment.BASE_WHEELBASE / 2) / (radius - embodiment.BASE_TRACK / 2))
         assert steer == pytest.approx(math.copysign(inner, twist[0] * twist[2]))
+
+
+def test_close_leaves_the_base_stopped(base_and_sim):
+    base, sim = base_and_sim
+    _drive(base, (0.4, 0.0, 0.0), 0.3)
+    base.close()
+    time.sleep(0.05)
+    assert sim.last_command()[1] == (0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(faults.BusLostError, match="not connected"):
+        base.send_velocity(0.1, 0.0, 0.0)

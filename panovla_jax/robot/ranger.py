@@ -191,15 +191,18 @@ class RangerBase:
         """Zero twist, stop the threads, release the bus."""
         if self.bus is None:
             return
+        with self._lock:  # the sender's last frames are zero from here on
+            self._twist = np.zeros(3)
+            self._last_command = None
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        self._threads.clear()
         try:
             if self.bus_error is None:
                 self._send(MOTION_COMMAND_ID, encode_motion(0, 0, 0, 0))
         except BusLostError:
             pass
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=1.0)
-        self._threads.clear()
         self.bus.shutdown()
         self.bus = None
 
