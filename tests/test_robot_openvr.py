@@ -220,3 +220,18 @@ def test_no_steamvr_is_one_clear_error():
     )  # fmt: skip
     with pytest.raises(OpenVRUnavailable, match="SteamVR is not reachable: .*is SteamVR running"):
         connect_steamvr(bindings)
+
+
+def test_ticks_pace_samples_at_the_control_rate(rig):
+    sys, _, clock = rig
+    slept = []
+
+    def sleep(dt):
+        slept.append(dt)
+        clock.t += dt
+
+    src = OpenVRSource(parse_tracker_config(CONFIG), sys, clock=clock, sleep=sleep)
+    ticks = list(src.ticks(25.0, duration=0.2))
+    assert [round(t - 100.0, 6) for t, _ in ticks] == [0.0, 0.04, 0.08, 0.12, 0.16, 0.2]
+    assert all(len(frames) == 1 and frames[0].valid.all() for _, frames in ticks)
+    assert [f.seq for _, (f,) in ticks] == [1, 2, 3, 4, 5, 6]

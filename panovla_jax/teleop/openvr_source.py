@@ -33,8 +33,9 @@ controller axis whose type is ``k_eControllerAxis_Trigger`` (axis 1 if none says
 from __future__ import annotations
 
 import json
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -153,6 +154,11 @@ def connect_steamvr(openvr_module=None):
         raise OpenVRUnavailable(f"SteamVR is not reachable: {e} (is SteamVR running?)") from None
 
 
+def open_tracker_source(config_path: str | Path) -> OpenVRSource:
+    """The SteamVR source of a tracker config file (SteamVR must be running)."""
+    return OpenVRSource(load_tracker_config(config_path))
+
+
 class OpenVRSource:
     """The six devices of a tracker config, read from SteamVR (see the module docstring)."""
 
@@ -163,12 +169,14 @@ class OpenVRSource:
         *,
         openvr_module=None,
         clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
     ):
         self.vr = openvr_module or _import_openvr()
         self._owns_runtime = system is None  # shut SteamVR's client down only if we started it
         self.system = system if system is not None else connect_steamvr(self.vr)
         self.config = config
         self._clock = clock
+        self._sleep = sleep
         self._seq = 0
         self._index: dict[str, int | None] = dict.fromkeys(DEVICES)
         self._trigger_axis: dict[int, int] = {}
@@ -277,6 +285,22 @@ class OpenVRSource:
         """TrackerSource: one fresh sample (a live runtime has no backlog to drain)."""
         del now
         return [self.sample()]
+
+    def ticks(
+        self, rate_hz: float, duration: float = math.inf
+    ) -> Iterator[tuple[float, list[TrackerFrame]]]:
+        """Wall-clock control ticks at ``rate_hz`` for ``duration`` s: (time, [one sample]),
+        like ``UdpReceiver.ticks``, so the teleop loop drives either source the same way."""
+        period = 1.0 / rate_hz
+        t0 = self._clock()
+        k = 0
+        while k * period <= duration:
+            delay = t0 + k * period - self._clock()
+            if delay > 0:
+                self._sleep(delay)
+            frames = self.poll()
+            yield frames[0].timestamp, frames
+            k += 1
 
     def check(self) -> str:
         """A printable line per device: which SteamVR device it is and whether it tracks."""
