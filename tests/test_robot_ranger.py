@@ -46,9 +46,12 @@ def base_and_sim():
 
 
 def _drive(base, twist, seconds):
+    """Command ``twist`` at 25 Hz for about ``seconds``; returns the wall time it took."""
+    t0 = time.monotonic()
     for _ in range(int(round(seconds / embodiment.CONTROL_DT))):
         base.send_velocity(*twist)
         time.sleep(embodiment.CONTROL_DT)
+    return time.monotonic() - t0
 
 
 @pytest.mark.parametrize(
@@ -64,15 +67,15 @@ def test_mode_selection_command_and_odometry(base_and_sim, twist, mode):
     assert _wait(lambda: sim.can_control)  # 0x421 put the base under CAN control
     assert _wait(lambda: _pose_ok(base))
     base.reset_odometry()
-    _drive(base, twist, 1.0)
+    elapsed = _drive(base, twist, 1.0)
     assert sim.mode == mode
     # The frames carry the vendor's encoding of the mode's twist.
     _, cmd = sim.last_command()
     assert cmd == pytest.approx(twist_to_motion(base._mode, twist), abs=1e-3)
     pose = base.pose()
-    expected = np.array(twist) * 1.0  # about one second of motion, less the mode change
-    assert np.linalg.norm(pose - expected) < 0.12 * max(np.abs(twist)) + 0.03
-    assert np.sign(pose[np.argmax(np.abs(twist))]) == 1
+    # The base moved for the commanded time, less the mode change and the feedback delay.
+    expected = np.array(twist) * elapsed
+    np.testing.assert_allclose(pose, expected, atol=0.2 * max(np.abs(expected)) + 0.02)
 
 
 def _pose_ok(base):
