@@ -24,6 +24,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from data_pipeline.replay import RESET_KEY_EXTRA
 from data_pipeline.schema import Episode
 from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
@@ -97,8 +98,8 @@ class Collector:
             frame_hook=lambda env: frame_poses(env.data),
         )  # fmt: skip
 
-    def episode(self, rollout: dict, setting: str) -> Episode:
-        """Render every frame and assemble the schema episode."""
+    def episode(self, rollout: dict, setting: str, key) -> Episode:
+        """Render every frame and assemble the schema episode (``key``: its env reset key)."""
         images = {cam: [] for cam in embodiment.LOCAL_CAMERAS}
         pano, depth, seg = [], [], []
         poses = rollout["frames"]
@@ -125,6 +126,7 @@ class Collector:
             extras={
                 "pano_depth": np.stack(depth).astype(np.float32),
                 "pano_seg": np.stack(seg),
+                RESET_KEY_EXTRA: np.tile(np.asarray(jax.random.key_data(key), np.uint32), (t, 1)),
             },
         )
 
@@ -152,7 +154,8 @@ def main(argv=None) -> int:
         for i in bar:
             setting = settings[i % len(settings)]
             t0 = time.perf_counter()
-            rollout = collector.attempt(jax.random.fold_in(base_key, i), setting)
+            key = jax.random.fold_in(base_key, i)
+            rollout = collector.attempt(key, setting)
             t1 = time.perf_counter()
             sim_time += t1 - t0
             ok = bool(rollout["success"])
@@ -160,7 +163,7 @@ def main(argv=None) -> int:
             tally[setting][1] += 1
             target = writer if ok else failures
             if target is not None:
-                target.add_episode(collector.episode(rollout, setting))
+                target.add_episode(collector.episode(rollout, setting, key))
                 frames += len(rollout["frames"])
                 render_time += time.perf_counter() - t1
             done = sum(s for s, _ in tally.values())

@@ -1,0 +1,145 @@
+"""Closed-loop rollouts in the plain-MuJoCo twin: the CPU path of closed-loop evaluation.
+
+Batched MJX compiles for minutes per batch shape on a CPU; plain MuJoCo steps one env in well
+under a millisecond per physics substep and needs no compile. :class:`TwinClosedLoop` steps n
+:class:`~sim.env.MujocoEnv` twins in lockstep, renders the cameras of all n with one jitted,
+vmapped call of the same ray caster the MJX path uses, and queries the policy once per chunk
+for the whole batch, so the policy sees exactly what :class:`sim.rollout.ClosedLoop` would show
+it. Env ``i`` of a batch starts from ``env_keys(rng, n)[i]``, as env ``i`` of the MJX batch does.
+
+Shapes: n envs, k stages, H chunk length.
+"""
+
+from __future__ import annotations
+
+import time
+import typing
+
+import jax
+import numpy as np
+
+from panovla_jax import embodiment
+from sim.env import MujocoEnv, env_keys, make_renderer
+from sim.rollout import PolicyFn, RolloutResult, video_frame
+
+
+class _Poses(typing.NamedTuple):
+    """The poses the ray caster reads (sim/render.py) of n MjData, stacked: a pytree."""
+
+    geom_xpos: np.ndarray  # [n, ngeom, 3]
+    geom_xmat: np.ndarray  # [n, ngeom, 9]
+    cam_xpos: np.ndarray  # [n, ncam, 3]
+    cam_xmat: np.ndarray  # [n, ncam, 9]
+    site_xpos: np.ndarray  # [n, nsite, 3]
+    site_xmat: np.ndarray  # [n, nsite, 9]
+
+    @classmethod
+    def of(cls, datas) -> _Poses:
+        return cls(*(np.stack([np.asarray(getattr(d, f), np.float32) for d in datas])
+                     for f in cls._fields))  # fmt: skip
+
+
+class TwinClosedLoop:
+    """n plain-MuJoCo envs of one task stepped together, with batched cameras."""
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        num_envs: int,
+        setting: str | None = None,
+        max_steps: int | None = None,
+        image_size: int,
+        pano_height: int,
+    ):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.envs = [MujocoEnv(task, setting=setting, max_steps=max_steps) for _ in range(num_envs)]
+        env = self.envs[0]
+        self.task = env.task
+        self.num_envs = num_envs
+        self.max_steps = env.sim.max_steps
+        renderer = make_renderer(
+            env.model, env.sim.geom_class, image_size, pano_height, embodiment.LOCAL_CAMERAS
+        )
+        self._render = jax.jit(jax.vmap(renderer.render))
+
+    def observe(self) -> dict:
+        """The policy's observation of every env (the layout of ``sim.rollout.PolicyFn``)."""
+        images = jax.device_get(self._render(_Poses.of([e.data for e in self.envs])))
+        return {
+            "images": {c: images[c]["rgb"] for c in embodiment.LOCAL_CAMERAS},
+            "pano": images[embodiment.PANO_CAMERA]["rgb"],
+            "state": np.stack([e.obs()["state"] for e in self.envs]).astype(np.float32),
+            "instruction": [e.instruction for e in self.envs],
+        }
+
+    def run(
+        self,
+        policy_fn: PolicyFn,
+        rng: jax.Array,
+        *,
+        steps_per_chunk: int = 8,
+        max_steps: int | None = None,
+        video_envs: int = 0,
+    ) -> RolloutResult:
+        """One episode per env from ``rng`` (env i from ``env_keys(rng, n)[i]``)."""
+        return self.run_from(
+            policy_fn, env_keys(rng, self.num_envs), steps_per_chunk=steps_per_chunk,
+            max_steps=max_steps, video_envs=video_envs,
+        )  # fmt: skip
+
+    def run_from(
+        self,
+        policy_fn: PolicyFn,
+        keys,
+        settings: list[str] | None = None,
+        *,
+        steps_per_chunk: int = 8,
+        max_steps: int | None = None,
+        video_envs: int = 0,
+    ) -> RolloutResult:
+        """One episode per env from explicit reset keys [n] (and spatial settings, default the
+        envs' own); done envs keep their latched stages and stop stepping."""
+        if len(keys) != self.num_envs:
+            raise ValueError(f"{len(keys)} reset keys for {self.num_envs} envs")
+        max_steps = self.max_steps if max_steps is None else min(max_steps, self.max_steps)
+        for i, env in enumerate(self.envs):
+            env.reset(keys[i], None if settings is None else settings[i])
+        frames: list[np.ndarray] = []
+        policy_s = sim_s = render_s = 0.0
+        t = 0
+        while t < max_steps and not all(e.done for e in self.envs):
+            t0 = time.perf_counter()
+            obs = self.observe()
+            render_s += time.perf_counter() - t0
+            if video_envs:
+                frames.append(video_frame(obs, video_envs))
+            t0 = time.perf_counter()
+            chunk = np.asarray(policy_fn(obs), np.float32)  # [n, H, 17]
+            policy_s += time.perf_counter() - t0
+            if chunk.shape[0] != self.num_envs or chunk.shape[2] != embodiment.ACTION_DIM:
+                raise ValueError(
+                    f"policy returned {chunk.shape}, expected [{self.num_envs}, H, 17]"
+                )
+            t0 = time.perf_counter()
+            steps = min(steps_per_chunk, chunk.shape[1], max_steps - t)
+            for i, env in enumerate(self.envs):
+                for j in range(steps):
+                    if env.done:
+                        break
+                    env.step(chunk[i, j])
+            t += steps
+            sim_s += time.perf_counter() - t0
+        stage_steps = np.stack([e.stage_frames for e in self.envs])
+        return RolloutResult(
+            stages=np.stack([e.stages for e in self.envs]),
+            stage_steps=stage_steps,
+            success=np.array([e.success for e in self.envs]),
+            settings=[e.setting for e in self.envs],
+            steps=t,
+            policy_s=policy_s,
+            sim_s=sim_s,
+            render_s=render_s,
+            frames=frames,
+        )
