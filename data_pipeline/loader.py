@@ -38,6 +38,7 @@ import numpy as np
 from data_pipeline.manifest import NORM_STATS_NAME
 from data_pipeline.reader import Dataset
 from data_pipeline.transforms import (
+    PRIVILEGED_EXTRA,
     AugmentConfig,
     InputTransform,
     NormStats,
@@ -65,8 +66,15 @@ class FrameSource:
         action_horizon: int,
         image_size: tuple[int, int] | None = None,  # model sizes, to decode JPEGs no larger
         pano_size: tuple[int, int] | None = None,  # than needed (None: full size)
+        privileged: bool = False,  # add "privileged" from the PRIVILEGED_EXTRA extra
     ):
         self._dataset = Dataset(root)
+        self._privileged = privileged
+        if privileged and PRIVILEGED_EXTRA not in self._dataset.features.get("extras", {}):
+            raise ValueError(
+                f"{root}: no {PRIVILEGED_EXTRA!r} extra in this dataset (collect it again with "
+                "experiments.collect) but data.privileged_state is set"
+            )
         self._horizon = action_horizon
         self._episodes = self._dataset.episodes
         self._reduce = _decode_reductions(self._dataset, image_size, pano_size)
@@ -81,7 +89,7 @@ class FrameSource:
         low = self._dataset.lowdim()
         episode_actions = low["action"][ep["start"] : ep["start"] + ep["length"]]
         actions, valid = chunk_actions(episode_actions, fr["frame_index"], self._horizon)
-        return {
+        out = {
             "images": fr["images"],
             "pano": fr["pano"],
             "state": fr["state"],
@@ -92,6 +100,9 @@ class FrameSource:
             "episode_index": fr["episode_index"],
             "frame_index": fr["frame_index"],
         }
+        if self._privileged:
+            out["privileged"] = fr["extras"][PRIVILEGED_EXTRA]
+        return out
 
     def __repr__(self) -> str:  # grain prints sources in its debug output
         return f"FrameSource({self._dataset.root}, horizon={self._horizon})"
@@ -192,6 +203,7 @@ def make_loader(
     shard_count: int | None = None,
     num_epochs: int | None = None,
     include_ids: bool = False,
+    privileged: bool = False,
 ) -> Loader:
     """Batches of one JAX process's shard of a dataset (see the module docstring).
 
@@ -200,7 +212,8 @@ def make_loader(
     jax.process_count(). num_epochs None repeats forever; a finite count ends the iterator
     (the last partial batch is dropped). num_threads: threads per process preparing batches.
     include_ids adds batch["ids"] = {"index", "episode_index", "frame_index"}: int64 [B], for
-    bookkeeping (evaluation, debugging); the model ignores it.
+    bookkeeping (evaluation, debugging); the model ignores it. privileged feeds each frame's
+    PRIVILEGED_EXTRA into the state's padding (the learning diagnostic; simulated data only).
     """
     root = Path(dataset_root)
     if batch_size < 1:
@@ -227,7 +240,9 @@ def make_loader(
         tokenizer=tokenizer,
         augment=AugmentConfig() if augment else None,
     )
-    source = FrameSource(root, action_horizon, transform.image_size, transform.pano_size)
+    source = FrameSource(
+        root, action_horizon, transform.image_size, transform.pano_size, privileged=privileged
+    )
     if len(source) < shard_count:
         raise ValueError(f"{root}: {len(source)} frames cannot be split over {shard_count} shards")
     ds = grain.MapDataset.source(source).shuffle(seed=seed)[shard_index::shard_count]
@@ -283,5 +298,6 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         tokenizer=load_prompt_tokenizer(tokenizer_path, model.max_token_len),
         augment=data.augment,
         num_workers=data.num_workers,
+        privileged=data.privileged_state,
     )
     return loader, norm_stats

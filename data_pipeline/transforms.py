@@ -28,6 +28,11 @@ Tokenizer = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
 QUANTILE_EPS = 1e-6  # the π0.5 denominator guard in (x - q01) / (q99 - q01 + eps)
 
 
+# Per-frame extra of simulated episodes: the tracked bodies' positions in the robot frame
+# (sim.env.TaskSim.privileged_state), the privileged input of the learning diagnostic.
+PRIVILEGED_EXTRA = "privileged_state"
+
+
 # -- normalisation statistics ----------------------------------------------------------------
 
 
@@ -258,7 +263,9 @@ class InputTransform:
 
     Raw sample keys: "images" {camera: [h, w, 3] uint8} (a subset of the local cameras),
     "pano" [H, W, 3] uint8, "state" [d] float32, "instruction" str, and for training
-    "actions" [h, d] absolute float32 with "action_mask" [h] bool.
+    "actions" [h, d] absolute float32 with "action_mask" [h] bool. An optional "privileged"
+    [p] float32 (metres, sim only) fills the state's padding dims d .. d+p-1 as it is: only a
+    model with ``state_token`` reads them (the prompt carries the d real dims).
     """
 
     norm_stats: dict[str, NormStats]  # "state" and "actions" (actions: of the relative form)
@@ -305,12 +312,21 @@ class InputTransform:
             # The ERP's columns are directions in the robot frame: no crop, rotation or roll.
             pano = color_jitter(pano, rng, self.augment)
 
+        state_in = state_norm
+        if raw.get("privileged") is not None:
+            privileged = np.asarray(raw["privileged"], np.float32).reshape(-1)
+            if state.shape[0] + privileged.shape[0] > self.model_action_dim:
+                raise ValueError(
+                    f"{privileged.shape[0]} privileged dims do not fit the state's padding "
+                    f"({self.model_action_dim} - {state.shape[0]})"
+                )
+            state_in = np.concatenate([state_norm, privileged])
         obs = {
             "images": images,
             "image_masks": masks,
             "pano": to_model_range(pano),
             "pano_mask": np.bool_(True),
-            "state": pad_last(state_norm, self.model_action_dim),
+            "state": pad_last(state_in, self.model_action_dim),
         }
         if self.tokenizer is not None:
             ids, mask = self.tokenizer(raw["instruction"], state_norm)

@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from data_pipeline.replay import RESET_KEY_EXTRA
+from data_pipeline.transforms import PRIVILEGED_EXTRA
 from data_pipeline.schema import Episode
 from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
@@ -95,14 +96,14 @@ class Collector:
         """One expert rollout (``run_episode``'s record, with the poses of every frame)."""
         return run_episode(
             self.env, self.expert, key, setting=setting, record=True,
-            frame_hook=lambda env: frame_poses(env.data),
+            frame_hook=lambda env: (frame_poses(env.data), env.privileged_state()),
         )  # fmt: skip
 
     def episode(self, rollout: dict, setting: str, key) -> Episode:
         """Render every frame and assemble the schema episode (``key``: its env reset key)."""
         images = {cam: [] for cam in embodiment.LOCAL_CAMERAS}
         pano, depth, seg = [], [], []
-        poses = rollout["frames"]
+        poses = [f for f, _ in rollout["frames"]]
         for frame in poses:
             out = jax.device_get(self._render(frame))
             for cam in embodiment.LOCAL_CAMERAS:
@@ -126,6 +127,7 @@ class Collector:
             extras={
                 "pano_depth": np.stack(depth).astype(np.float32),
                 "pano_seg": np.stack(seg),
+                PRIVILEGED_EXTRA: np.stack([p for _, p in rollout["frames"]]),
                 RESET_KEY_EXTRA: np.tile(np.asarray(jax.random.key_data(key), np.uint32), (t, 1)),
             },
         )

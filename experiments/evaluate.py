@@ -48,6 +48,7 @@ def policy_fn_for(policy):
                 "pano": obs["pano"][i],
                 "state": obs["state"][i],
                 "prompt": obs["instruction"][i],
+                **({"privileged": obs["privileged"][i]} if "privileged" in obs else {}),
             }
             for i in range(n)
         ]

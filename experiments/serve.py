@@ -63,6 +63,7 @@ class ServingInputTransform:
                 "pano": raw["pano"],
                 "state": raw["state"],
                 "instruction": raw["prompt"],
+                "privileged": raw.get("privileged"),
             }
         )
         return sample["observation"]

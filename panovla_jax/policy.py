@@ -54,6 +54,9 @@ InputTransform = Callable[[dict], Mapping]
 OutputTransform = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 OBSERVATION_KEYS = ("images", "pano", "state", "prompt")
+# Optional keys: "privileged", the simulator's object positions [p] for a policy trained with
+# data.privileged_state (a diagnostic; no robot sends it).
+OPTIONAL_OBSERVATION_KEYS = ("privileged",)
 # Larger images are refused: nothing a robot camera sends, and a guard against memory blow-ups.
 MAX_IMAGE_SIDE = 8192
 
@@ -111,7 +114,7 @@ def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS)
             f"observation is missing {', '.join(repr(k) for k in missing)} "
             f"(needs {', '.join(OBSERVATION_KEYS)})"
         )
-    unknown = [k for k in obs if k not in OBSERVATION_KEYS]
+    unknown = [k for k in obs if k not in OBSERVATION_KEYS + OPTIONAL_OBSERVATION_KEYS]
     if unknown:
         raise ObservationError(
             f"observation has unknown key(s) {', '.join(repr(k) for k in unknown)} "
@@ -162,12 +165,22 @@ def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS)
     prompt = obs["prompt"]
     if not isinstance(prompt, str) or not prompt.strip():
         raise ObservationError(f"'prompt' must be a non-empty str, got {_describe(prompt)}")
-    return {
+    out = {
         "images": checked_images,
         "pano": pano,
         "state": state.astype(np.float32),
         "prompt": prompt,
     }
+    if obs.get("privileged") is not None:
+        privileged = np.asarray(obs["privileged"])
+        if privileged.dtype.kind != "f" or privileged.ndim != 1:
+            raise ObservationError(
+                f"'privileged' must be a float vector, got {_describe(obs['privileged'])}"
+            )
+        if not np.isfinite(privileged).all():
+            raise ObservationError("'privileged' has non-finite values")
+        out["privileged"] = privileged.astype(np.float32)
+    return out
 
 
 # ------------------------------------------------------------------------------ sampler

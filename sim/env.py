@@ -125,6 +125,21 @@ class TaskSim:
             [qpos[self.index.arm_qpos], ctrl[self.index.gripper_actuator], rel]
         ).astype(xp.float32)
 
+    def privileged_state(self, data, xp=np):
+        """The task's tracked bodies' positions in the robot's current base frame, metres:
+        [3 * len(task.tracked_bodies)] float32 (x forward, y left, z up from the base joint).
+
+        Not an observation a real robot has: the privileged input of the learning diagnostic
+        that separates the learner from the vision (experiments/RESULTS.md).
+        """
+        base = data.qpos[self.index.base_qpos]
+        c, s = xp.cos(base[2]), xp.sin(base[2])
+        ids = np.array(list(self.index.body.values()), np.int64)
+        d = xp.asarray(data.xpos)[ids]  # [k, 3] world
+        dx, dy = d[:, 0] - base[0], d[:, 1] - base[1]
+        rel = xp.stack([c * dx + s * dy, -s * dx + c * dy, d[:, 2]], axis=-1)
+        return rel.reshape(-1).astype(xp.float32)
+
     def progress(self, data, stages, memory, layout, xp=np):
         """(stages [k], memory, mocap_pos [nmocap, 3]) after a step of one env."""
         view = self.index.view(data)
@@ -387,6 +402,10 @@ class MujocoEnv:
     def obs(self) -> dict:
         """{"state": [17] float32}."""
         return {"state": self.sim.state(self.data.qpos, self.data.ctrl, self.start_pose, np)}
+
+    def privileged_state(self) -> np.ndarray:
+        """:meth:`TaskSim.privileged_state` of the current state."""
+        return self.sim.privileged_state(self.data, np)
 
     def view(self) -> dict:
         """The predicates' view of the current state (numpy), e.g. for experts."""

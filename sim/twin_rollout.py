@@ -51,6 +51,7 @@ class TwinClosedLoop:
         max_steps: int | None = None,
         image_size: int,
         pano_height: int,
+        privileged: bool = False,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -59,6 +60,7 @@ class TwinClosedLoop:
         self.task = env.task
         self.num_envs = num_envs
         self.max_steps = env.sim.max_steps
+        self.privileged = privileged  # add "privileged" [n, p] (TaskSim.privileged_state)
         renderer = make_renderer(
             env.model, env.sim.geom_class, image_size, pano_height, embodiment.LOCAL_CAMERAS
         )
@@ -67,12 +69,15 @@ class TwinClosedLoop:
     def observe(self) -> dict:
         """The policy's observation of every env (the layout of ``sim.rollout.PolicyFn``)."""
         images = jax.device_get(self._render(_Poses.of([e.data for e in self.envs])))
-        return {
+        obs = {
             "images": {c: images[c]["rgb"] for c in embodiment.LOCAL_CAMERAS},
             "pano": images[embodiment.PANO_CAMERA]["rgb"],
             "state": np.stack([e.obs()["state"] for e in self.envs]).astype(np.float32),
             "instruction": [e.instruction for e in self.envs],
         }
+        if self.privileged:
+            obs["privileged"] = np.stack([e.privileged_state() for e in self.envs])
+        return obs
 
     def run(
         self,

@@ -57,7 +57,7 @@ def count(
     if num_images is None:
         num_images = 3 + (cfg.method in ("pi05_pano", "pi05_stacked_pano"))
     prompt = cfg.max_token_len if prompt_tokens is None else prompt_tokens
-    t_prefix = num_images * img_tokens + prompt
+    t_prefix = num_images * img_tokens + prompt + int(cfg.state_token)
     t_pano = cfg.num_pano_tokens if cfg.uses_pano_expert else 0
     t_act = cfg.action_horizon
 

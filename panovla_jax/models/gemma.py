@@ -73,10 +73,17 @@ VARIANTS: dict[str, GemmaConfig] = {
     "pano_300m": GemmaConfig(1024, 18, 4096, 8, 1, 256),
     # The size at which the public implementation is usually tested.
     "dummy": GemmaConfig(64, 4, 128, 8, 1, 16),
+    # The `small` tier (≈ 5-15 M parameters a model): trains in minutes on one GPU, fits the
+    # closed-loop learning runs of experiments/RESULTS.md; shares depth/heads/head dim.
+    "small_vlm": GemmaConfig(256, 4, 1024, 4, 1, 64),
+    "small_action": GemmaConfig(128, 4, 512, 4, 1, 64),
+    "small_pano": GemmaConfig(192, 4, 768, 4, 1, 64),
     # Tiny variants for tests (they share depth/heads/head dim, so they combine).
     "tiny_vlm": GemmaConfig(64, 2, 128, 2, 1, 16),
     "tiny_action": GemmaConfig(32, 2, 64, 2, 1, 16),
     "tiny_pano": GemmaConfig(48, 2, 96, 2, 1, 16),
+    # A wider action expert in the tiny geometry: the CPU recipe's (experiments/RESULTS.md).
+    "mini_action": GemmaConfig(128, 2, 512, 2, 1, 16),
 }
 
 

@@ -101,6 +101,18 @@ class PanoEncoderConfig:
 VARIANTS = {
     # 8,048,401 parameters; a 256x512 ERP gives 32x64 dense features of 256 channels.
     "base": PanoEncoderConfig(),
+    # The `small` tier: three stages (stride 8 before the decoder) for 64x128 to 128x256 ERPs.
+    "small": PanoEncoderConfig(
+        widths=(16, 32, 64),
+        depths=(1, 1, 1),
+        strides=(2, 2, 2),
+        block_kernel=5,
+        mlp_ratio=2,
+        decoder_width=32,
+        decoder_convs=1,
+        output_stride=4,
+        seg_classes=4,
+    ),
     # 4 stages would be wasted on test-sized panoramas: two stages, total stride 4.
     "tiny": PanoEncoderConfig(
         widths=(8, 16),

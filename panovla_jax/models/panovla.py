@@ -69,6 +69,12 @@ class ModelConfig:
     # flow steps before the loop (they depend on t alone): one batched product per norm
     # instead of a matrix-vector product per layer and step.
     precompute_adarms: bool = True
+    # A continuous state token (π0's design: one Dense projection of the padded state [A] at
+    # the end of the prefix) beside π0.5's discretised state in the prompt. Off for the paper's
+    # models: a VLM trained from scratch has no ordinal sense of the 256 state-bin tokens, so
+    # CPU-size models read the state through this token (experiments/RESULTS.md), and the
+    # privileged-state diagnostic feeds object poses through the state's padding dims.
+    state_token: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -180,6 +186,8 @@ class PanoVLA(nn.Module):
         self.action_out_proj = nn.Dense(cfg.action_dim)
         self.time_mlp_in = nn.Dense(action_width)
         self.time_mlp_out = nn.Dense(action_width)
+        if cfg.state_token:
+            self.state_proj = nn.Dense(experts[0].width)
         if cfg.method == "panovla":
             self.pano_encoder = pano_encoder.PanoEncoder(
                 pano_encoder.get_config(cfg.pano_encoder_variant)
@@ -221,8 +229,13 @@ class PanoVLA(nn.Module):
         img_tokens = img_tokens.reshape(b, n * t_img, d)
         img_mask = jnp.repeat(image_masks, t_img, axis=1)
         txt_tokens = self.PaliGemma.llm.embed(obs.tokenized_prompt)
-        tokens = jnp.concatenate([img_tokens.astype(txt_tokens.dtype), txt_tokens], axis=1)
-        input_mask = jnp.concatenate([img_mask, obs.tokenized_prompt_mask], axis=1)
+        parts = [img_tokens.astype(txt_tokens.dtype), txt_tokens]
+        masks = [img_mask, obs.tokenized_prompt_mask]
+        if self.config.state_token:
+            parts.append(self.state_proj(obs.state)[:, None, :].astype(txt_tokens.dtype))
+            masks.append(jnp.ones((b, 1), bool))
+        tokens = jnp.concatenate(parts, axis=1)
+        input_mask = jnp.concatenate(masks, axis=1)
         ar_mask = jnp.zeros((tokens.shape[1],), bool)
         return tokens, input_mask, ar_mask
 

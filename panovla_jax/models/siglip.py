@@ -47,6 +47,7 @@ class SiglipConfig:
 # Size names as in big_vision: (width, depth, mlp_dim, num_heads).
 SIZES: dict[str, tuple[int, int, int, int]] = {
     "tiny": (32, 2, 64, 2),  # for tests
+    "mini": (128, 4, 512, 4),  # the `small` tier's image encoder
     "S": (384, 12, 1536, 6),
     "B": (768, 12, 3072, 12),
     "L": (1024, 24, 4096, 16),

@@ -24,6 +24,9 @@ class DataConfig:
     num_workers: int = 2  # grain worker processes (0 = in the main process)
     augment: bool = True  # training augmentations (crop/rotate front, colour jitter)
     synthetic_size: int = 32  # examples in the synthetic set (source="synthetic")
+    # Object positions (sim extra "privileged_state") in the state's padding dims: the
+    # learning diagnostic; needs model.state_token to be read.
+    privileged_state: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
