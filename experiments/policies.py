@@ -160,6 +160,7 @@ class ServingInputTransform:
                 "pano": raw["pano"],
                 "state": raw["state"],
                 "instruction": raw["prompt"],
+                "privileged": raw.get("privileged"),
             }
         )
         return sample["observation"]
