@@ -1,4 +1,4 @@
-"""Closed-loop evaluation in batched MJX: SCR, SR, per-stage curves, Wilson 95% intervals.
+"""Closed-loop evaluation in simulation: SCR, SR, per-stage curves, Wilson 95% intervals.
 
 `python -m experiments.evaluate --checkpoint DIR [DIR ...] --task T [T ...] [--trials N]
     [--setting S ...] [--envs N] [--steps-per-chunk 8] [--out DIR]`
@@ -6,8 +6,17 @@
     with a config's fresh random weights, for the throughput figures (env-steps/s and the
     split between policy, physics and rendering) at sizes no checkpoint exists for yet.
 
+`python -m experiments.evaluate --replay DATASET --task T`: the dataset's recorded expert actions
+    as the policy, each episode from its recorded reset key, through the same output transform,
+    chunk execution and action clipping a trained policy goes through: the check that the
+    evaluation path reproduces the expert (experiments/RESULTS.md).
+
+`--backend mjx` steps batched MJX envs (jitted; the GPU path), `--backend twin` steps as many
+plain-MuJoCo twins in lockstep with batched cameras (`sim.twin_rollout`; the CPU path: MJX
+compiles for minutes per batch shape on a CPU); `auto` picks twin on a CPU, mjx elsewhere.
+
 For every checkpoint × task × spatial setting, N trials run as batches of `--envs` parallel
-MJX envs: the policy sees the three local views, the ERP panorama and the state, predicts a
+envs: the policy sees the three local views, the ERP panorama and the state, predicts a
 32-step chunk, the envs execute `--steps-per-chunk` of it (relative actions made absolute by
 the policy's output transform), repeat until the episode ends. Writes `results.json`,
 `results.md` (one row per checkpoint and task), a per-stage
@@ -28,11 +37,18 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from data_pipeline import Dataset
+from data_pipeline.manifest import NORM_STATS_NAME
+from data_pipeline.replay import ReplayPolicy, reset_key_data
+from data_pipeline.transforms import load_norm_stats
 from experiments import policies
 from sim import metrics
 from sim.env import Env
 from sim.rollout import ClosedLoop
 from sim.tasks import get_task
+from sim.twin_rollout import TwinClosedLoop
+
+BACKENDS = ("auto", "mjx", "twin")
 
 
 def policy_fn_for(policy):
@@ -55,11 +71,28 @@ def policy_fn_for(policy):
     return fn
 
 
+def resolve_backend(backend: str) -> str:
+    """``auto`` → ``twin`` on a CPU (MJX compiles for minutes there), ``mjx`` elsewhere."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if backend == "auto":
+        return "twin" if jax.default_backend() == "cpu" else "mjx"
+    return backend
+
+
 @functools.lru_cache(maxsize=16)
-def closed_loop(task: str, num_envs: int, setting: str, max_steps: int | None, image_size: int,
-                pano_height: int) -> ClosedLoop:  # fmt: skip
-    """One jitted env batch per task, setting and size: a sweep compiles the simulator once for
-    all the checkpoints it evaluates, not once per checkpoint."""
+def closed_loop(task: str, num_envs: int, setting: str | None, max_steps: int | None,
+                image_size: int, pano_height: int, backend: str = "mjx",
+                privileged: bool = False) -> ClosedLoop | TwinClosedLoop:  # fmt: skip
+    """One env batch per task, setting, size and backend: a sweep builds (and for MJX compiles)
+    the simulator once for all the checkpoints it evaluates, not once per checkpoint."""
+    if backend == "twin":
+        return TwinClosedLoop(
+            task, num_envs=num_envs, setting=setting, max_steps=max_steps,
+            image_size=image_size, pano_height=pano_height, privileged=privileged,
+        )  # fmt: skip
+    if privileged:
+        raise ValueError("a privileged-state policy is evaluated with --backend twin")
     env = Env(task, num_envs=num_envs, setting=setting, max_steps=max_steps)
     return ClosedLoop(env, image_size=image_size, pano_height=pano_height)
 
@@ -77,20 +110,21 @@ def evaluate_policy(
     seed: int,
     video_envs: int = 0,
     progress: bool = True,
+    backend: str = "mjx",
 ) -> dict:
     """Every trial of every setting of one task, for one policy (``label`` names it in the
     results: its run directory, or ``random:<config>``)."""
     cfg = policy.config
     fn = policy_fn_for(policy)
+    privileged = bool(policy.metadata.get("privileged_state", False))
     stage_names = get_task(task).stages
     completed, groups, frames = [], [], []
     timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
     for setting in settings:
         loop = closed_loop(task, min(envs, trials), setting, max_steps, cfg.image_size[0],
-                           cfg.pano_size[0])  # fmt: skip
-        env = loop.env
+                           cfg.pano_size[0], backend, privileged)  # fmt: skip
         setting_stages = []
-        batches = -(-trials // env.num_envs)
+        batches = -(-trials // loop.num_envs)
         for b in tqdm(
             range(batches), desc=f"{Path(label).name} {task}/{setting}", disable=not progress
         ):
@@ -103,7 +137,7 @@ def evaluate_policy(
             timing["policy_s"] += res.policy_s
             timing["sim_s"] += res.sim_s
             timing["render_s"] += res.render_s
-            timing["env_steps"] += res.steps * env.num_envs
+            timing["env_steps"] += res.steps * loop.num_envs
         completed.append(np.concatenate(setting_stages)[:trials])
         groups += [setting] * len(completed[-1])
     # Pooled over every trial of every setting exactly as sim.metrics defines it ("all").
@@ -117,6 +151,53 @@ def evaluate_policy(
         "settings": {s: r.to_dict() for s, r in by_setting.items()},
         "timing": timing,
         "frames": frames,
+    }
+
+
+def evaluate_replay(
+    dataset: str,
+    task: str,
+    *,
+    envs: int,
+    steps_per_chunk: int,
+    horizon: int = 32,
+    progress: bool = True,
+) -> dict:
+    """The dataset's episodes of ``task`` replayed open loop through the policy-side action
+    transforms (``data_pipeline.replay``), each from its recorded reset key, in the twin."""
+    ds = Dataset(dataset)
+    picked = [i for i, e in enumerate(ds.episodes) if e["task"] == task]
+    if not picked:
+        raise ValueError(f"{dataset}: no episode of task {task!r}")
+    norm_stats = load_norm_stats(Path(dataset) / NORM_STATS_NAME)
+    stage_names = get_task(task).stages
+    completed, groups = [], []
+    timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
+    for lo in tqdm(range(0, len(picked), envs), desc=f"replay {task}", disable=not progress):
+        episodes = [ds.episode(i) for i in picked[lo : lo + envs]]
+        keys = [jax.random.wrap_key_data(reset_key_data(e, f"{dataset} episode {i}"))
+                for e, i in zip(episodes, picked[lo : lo + envs])]  # fmt: skip
+        settings = [e.spatial_setting for e in episodes]
+        # Cameras at 8 px: the replayed actions never look at them.
+        loop = closed_loop(task, len(episodes), None, None, 8, 8, "twin")
+        policy = ReplayPolicy(
+            episodes, norm_stats, horizon=horizon, steps_per_chunk=steps_per_chunk
+        )
+        res = loop.run_from(policy, keys, settings, steps_per_chunk=steps_per_chunk)
+        completed.append(res.stages)
+        groups += settings
+        timing["sim_s"] += res.sim_s
+        timing["env_steps"] += res.steps * len(episodes)
+    by_setting = metrics.evaluate_by_group(np.concatenate(completed), stage_names, groups)
+    overall = by_setting.pop("all")
+    return {
+        "checkpoint": f"replay:{dataset}",
+        "method": "expert replay",
+        "task": task,
+        "overall": overall.to_dict(),
+        "settings": {s: r.to_dict() for s, r in by_setting.items()},
+        "timing": timing,
+        "frames": [],
     }
 
 
@@ -202,12 +283,20 @@ def _policies(args):
 def run(args) -> list[dict]:
     """The sweep: every checkpoint × task × spatial setting."""
     plan = {task: _settings_for(task, args.setting) for task in args.task}  # check all first
-    policies = list(_policies(args))
+    policies = [] if args.replay else list(_policies(args))
+    backend = resolve_backend(args.backend)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
     for task, settings in plan.items():
         task_results = []
+        if args.replay:
+            t0 = time.time()
+            r = evaluate_replay(
+                args.replay, task, envs=args.envs, steps_per_chunk=args.steps_per_chunk
+            )
+            r["wall_s"] = time.time() - t0
+            task_results.append(r)
         for label, policy in policies:
             t0 = time.time()
             r = evaluate_policy(
@@ -221,6 +310,7 @@ def run(args) -> list[dict]:
                 max_steps=args.max_steps,
                 seed=args.seed,
                 video_envs=args.video_envs,
+                backend=backend,
             )
             r["wall_s"] = time.time() - t0
             t = r["timing"]
@@ -244,6 +334,7 @@ def main(argv=None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", nargs="+", help="run directories")
     src.add_argument("--config", help="a config with fresh random weights (throughput only)")
+    src.add_argument("--replay", metavar="DATASET", help="recorded expert actions as the policy")
     p.add_argument("overrides", nargs="*", help="config field=value overrides (with --config)")
     p.add_argument("--task", nargs="+", required=True, help="one or more tasks (a sweep)")
     p.add_argument("--trials", type=int, default=15, help="trials per spatial setting")
@@ -254,11 +345,15 @@ def main(argv=None) -> int:
     p.add_argument("--num-steps", type=int, default=10, help="flow steps per chunk")
     p.add_argument("--video-envs", type=int, default=2, help="envs shown in the mp4 (0: none)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--backend", choices=BACKENDS, default="auto",
+        help="mjx (batched, jitted), twin (plain MuJoCo), auto: twin on a CPU",
+    )  # fmt: skip
     p.add_argument("--out", default="runs/eval")
     args = p.parse_args(argv)
     if args.overrides and not args.config:
         p.error("overrides apply to --config only")
-    for ckpt in args.checkpoint or ():
+    for ckpt in list(args.checkpoint or ()) + ([args.replay] if args.replay else []):
         if not Path(ckpt).exists():
             print(f"error: no checkpoint directory {ckpt}", file=sys.stderr)
             return 2

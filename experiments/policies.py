@@ -208,7 +208,10 @@ def make_transforms_factory(
             raise PolicyError(f"checkpoint meta holds no usable config: {e}") from None
         stats, stats_source = resolve_norm_stats(meta, cfg, norm_stats, run_dir)
         tok = resolve_tokenizer(cfg, tokenizer, run_dir)
-        sources.update(norm_stats=stats_source, tokenizer=str(tok), name=cfg.name)
+        sources.update(
+            norm_stats=stats_source, tokenizer=str(tok), name=cfg.name,
+            privileged_state=cfg.data.privileged_state,
+        )  # fmt: skip
         return build_transforms(stats, model, tok)
 
     make.sources = sources
@@ -235,6 +238,8 @@ def load_policy(
         config=factory.sources["name"],
         norm_stats_source=factory.sources["norm_stats"],
         tokenizer_source=factory.sources["tokenizer"],
+        # A diagnostic policy that reads the simulator's object positions ("privileged").
+        privileged_state=factory.sources["privileged_state"],
     )
     return policy
 

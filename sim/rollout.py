@@ -52,6 +52,10 @@ class ClosedLoop:
         self._step = jax.jit(env.step)
         self._render = jax.jit(jax.vmap(self.renderer.render))
 
+    @property
+    def num_envs(self) -> int:
+        return self.env.num_envs
+
     def observe(self, state) -> dict:
         images = jax.device_get(self._render(state.data))
         return {
