@@ -2,9 +2,11 @@
 
 Behaves like ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` (connect, read the
 metadata, ``infer(obs) -> dict``) without its numpy < 2 pin, and raises :class:`ServerError`
-carrying the server's message when a request is refused. Also here: :class:`ActionChunker`,
-the action-chunk broker of openpi's runtime (one policy query per ``steps_per_chunk`` control
-steps, the chunk's actions executed in order).
+carrying the server's message when a request is refused. A request may carry a deadline
+(``timeout``): past it :class:`RequestTimeout` is raised and the connection is closed, because a
+late reply would otherwise be taken for the answer to the next request. Also here:
+:class:`ActionChunker`, the action-chunk broker of openpi's runtime (one policy query per
+``steps_per_chunk`` control steps, the chunk's actions executed in order).
 """
 
 from __future__ import annotations
@@ -31,49 +33,77 @@ class ServerError(RuntimeError):
     """The server answered a request with an error message (the connection stays usable)."""
 
 
+class RequestTimeout(TimeoutError):
+    """No reply before the request's deadline; the connection is closed (open a new client)."""
+
+
 class PolicyClient:
     """One connection to a policy server. ``uri``: ``ws://host:port``.
 
     Retries the connection until ``connect_timeout`` seconds have passed (a server may still
-    be warming up), as openpi's client waits for its server.
+    be warming up), as openpi's client waits for its server. ``open_timeout`` bounds one attempt
+    (the handshake and the metadata message): a hung server is not waited on forever.
     """
 
-    def __init__(self, uri: str, *, connect_timeout: float = 30.0):
+    def __init__(self, uri: str, *, connect_timeout: float = 30.0, open_timeout: float = 10.0):
         if not uri.startswith(("ws://", "wss://")):
             uri = f"ws://{uri}"
         self.uri = uri
         deadline = time.monotonic() + connect_timeout
         while True:
+            ws = None
             try:
-                self._ws = open_connection(uri, open_timeout=10)
+                ws = open_connection(uri, open_timeout=open_timeout)
+                first = ws.recv(timeout=open_timeout)
+                self._ws = ws
                 break
-            except (OSError, websockets.InvalidHandshake):
-                if time.monotonic() > deadline:
+            except (OSError, websockets.InvalidHandshake, websockets.ConnectionClosed):
+                # OSError covers refused connections and TimeoutError (a hung server).
+                if ws is not None:
+                    ws.close()
+                if time.monotonic() + 0.2 > deadline:
                     raise ConnectionError(f"no policy server at {uri}") from None
                 time.sleep(0.2)
         self._packer = protocol.Packer()
-        self.metadata = protocol.unpackb(self._ws.recv())
+        self.metadata = protocol.unpackb(first)
 
     def get_server_metadata(self) -> dict:
         return self.metadata
 
-    def send_raw(self, message: bytes | str):
-        """Send one message as is and return the decoded reply (raises ServerError on text)."""
+    def send_raw(self, message: bytes | str, *, timeout: float | None = None):
+        """Send one message as is and return the decoded reply (raises ServerError on text).
+
+        ``timeout``: seconds to wait for the reply (None: forever); past it the connection is
+        closed and :class:`RequestTimeout` raised. A lost connection raises
+        ``websockets.ConnectionClosed``.
+        """
         self._ws.send(message)
-        reply = self._ws.recv()
+        try:
+            reply = self._ws.recv(timeout=timeout)
+        except TimeoutError:
+            self.abort()
+            raise RequestTimeout(f"no reply from {self.uri} within {timeout:.3g} s") from None
         if isinstance(reply, str):
             raise ServerError(reply)
         return protocol.unpackb(reply)
 
-    def infer(self, obs: dict) -> dict:
-        """One observation → the server's reply (``actions`` [H, 17], timings)."""
-        return self.send_raw(self._packer.pack(obs))
+    def infer(self, obs: dict, *, timeout: float | None = None) -> dict:
+        """One observation → the server's reply (``actions`` [H, 17], timings).
+
+        ``timeout``: the request's deadline in seconds (see :meth:`send_raw`).
+        """
+        return self.send_raw(self._packer.pack(obs), timeout=timeout)
 
     def reset(self) -> None:
         """Nothing to reset: the server keeps no per-episode state (openpi's interface)."""
 
     def close(self) -> None:
         self._ws.close()
+
+    def abort(self) -> None:
+        """Drop the connection without the closing handshake (a hung server would never
+        answer it)."""
+        self._ws.close_socket()
 
     def __enter__(self) -> PolicyClient:
         return self

@@ -1,9 +1,11 @@
 """Where a robot meets the policy loop: the adapter interface and the hardware (dry-run) side.
 
-A :class:`RobotAdapter` gives the control loop (``experiments/run_robot.py``) two calls:
+A :class:`RobotAdapter` gives the control loop (``panovla_jax.serving.runtime``) four calls:
 ``read_observation()`` (cameras and proprioception, in the server's observation schema without
-the prompt) and ``apply(action)`` (one absolute 17-D action, ``embodiment.ACTION``, executed for
-one 25 Hz control period). The simulator implements it in ``experiments/run_robot.py``.
+the prompt), ``apply(action)`` (one absolute 17-D action, ``embodiment.ACTION``, executed for
+one 25 Hz control period), and the two safe-stop calls the loop makes whenever it has no fresh
+commands: ``stop()`` (zero base velocity) and ``hold()`` (arms and grippers keep where they are
+now). The simulator implements it in ``experiments/run_robot.py``.
 
 :class:`HardwareAdapter` is the real robot's adapter, assembled from four narrow parts; the real
 drivers plug in there:
@@ -43,6 +45,25 @@ class RobotAdapter(typing.Protocol):
     def apply(self, action: np.ndarray) -> None:
         """Execute one absolute action [17] for one control period."""
         ...
+
+    def stop(self) -> None:
+        """Command zero base velocity (v_x = v_y = ω = 0) now."""
+        ...
+
+    def hold(self) -> None:
+        """Command the arms to their current joint positions and the grippers to their current
+        open/closed state, so nothing moves on an old target."""
+        ...
+
+
+def hold_action(state: np.ndarray) -> np.ndarray:
+    """The absolute action [17] that keeps a robot in ``state`` [17] where it is: joint targets
+    at the current joint positions, grippers as they are, zero base velocity."""
+    state = np.asarray(state, np.float32)
+    action = np.zeros(embodiment.ACTION_DIM, np.float32)
+    action[embodiment.ACTION.arm] = state[embodiment.STATE.arm]
+    action[embodiment.ACTION.gripper] = state[embodiment.STATE.gripper] >= 0.5
+    return embodiment.clip_action(action)
 
 
 class BaseDriver(typing.Protocol):
@@ -95,6 +116,15 @@ class HardwareAdapter:
             self.arms.send_joint_targets(name, cmd["arms"][name])
             self.arms.send_gripper(name, cmd["grippers"][name])
         self.base.send_velocity(*cmd["base"])
+
+    def stop(self) -> None:
+        self.base.send_velocity(0.0, 0.0, 0.0)
+
+    def hold(self) -> None:
+        cmd = split_action(hold_action(self.state.read()))
+        for name in embodiment.ARMS:
+            self.arms.send_joint_targets(name, cmd["arms"][name])
+            self.arms.send_gripper(name, cmd["grippers"][name])
 
 
 # ------------------------------------------------------------------------------ dry run
@@ -190,6 +220,10 @@ class DryRunAdapter(HardwareAdapter):
     def apply(self, action: np.ndarray) -> None:
         super().apply(action)
         self.robot.follow(action)
+
+    def hold(self) -> None:
+        super().hold()
+        self.robot.follow(hold_action(self.robot.read_state()))
 
 
 def dry_run_adapter(

@@ -1,0 +1,54 @@
+"""A policy server process whose faults a test injects: ``python tests/fault_server.py FLAG``.
+
+Serves :class:`panovla_jax.serving.server.PolicyServer` on 127.0.0.1 (a free port, printed as
+``PORT <n>``) with a policy of known chunks: action ``[0]`` is 0.01 × the request number,
+action ``[1]`` is 0.1 × the index in the chunk, the base drives at v_x = 0.195 m/s. While the file
+FLAG exists every request is answered with an error (``inference failed``). SIGKILL and SIGSTOP
+come from the test.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+
+import numpy as np
+
+from panovla_jax import embodiment
+from panovla_jax.policy import validate_observation
+from panovla_jax.serving.server import PolicyServer
+
+HORIZON = 10
+
+
+class KnownChunks:
+    def __init__(self, flag: str):
+        self.flag = flag
+        self.requests = itertools.count(1)
+
+    def validate(self, obs) -> dict:
+        return validate_observation(obs)
+
+    def infer(self, obs) -> dict:
+        if os.path.exists(self.flag):
+            raise RuntimeError("injected failure")
+        n = next(self.requests)
+        state = validate_observation(obs)["state"]
+        chunk = np.zeros((HORIZON, embodiment.ACTION_DIM), np.float32)
+        chunk[:, embodiment.ACTION.arm] = state[embodiment.STATE.arm]
+        chunk[:, 0] = 0.01 * n
+        chunk[:, 1] = 0.1 * np.arange(HORIZON)
+        chunk[:, embodiment.ACTION.base.start] = 0.195
+        return {"actions": chunk, "policy_timing": {}}
+
+
+def main() -> None:
+    server = PolicyServer(
+        KnownChunks(sys.argv[1]), port=0, metadata={"action_horizon": HORIZON}, workers=1
+    )
+    server.serve_forever(ready=lambda s: print(f"PORT {s.port}", flush=True))
+
+
+if __name__ == "__main__":
+    main()
