@@ -227,26 +227,35 @@ class PromptTokenizerFn:
     loads the SentencePiece model in each process on first use.
     """
 
-    def __init__(self, model_path: str | os.PathLike, max_len: int):
+    def __init__(self, model_path: str | os.PathLike, max_len: int, strict: bool = False):
         from panovla_jax.models.tokenizer import PromptTokenizer
 
-        self.model_path, self.max_len = Path(model_path), int(max_len)
-        self._tok = PromptTokenizer(self.model_path, self.max_len)  # fails early on a bad path
+        self.model_path, self.max_len, self.strict = Path(model_path), int(max_len), strict
+        # fails early on a bad path
+        self._tok = PromptTokenizer(self.model_path, self.max_len, strict=strict)
 
     def __call__(self, instruction: str, state_norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._tok is None:
             from panovla_jax.models.tokenizer import PromptTokenizer
 
-            self._tok = PromptTokenizer(self.model_path, self.max_len)
+            self._tok = PromptTokenizer(self.model_path, self.max_len, strict=self.strict)
         return self._tok.tokenize(instruction, state_norm)
 
     def __getstate__(self):
-        return {"model_path": self.model_path, "max_len": self.max_len, "_tok": None}
+        return {
+            "model_path": self.model_path,
+            "max_len": self.max_len,
+            "strict": self.strict,
+            "_tok": None,
+        }
 
 
-def load_prompt_tokenizer(model_path: str | os.PathLike, max_len: int) -> Tokenizer:
-    """The model's tokenizer (``panovla_jax.models.tokenizer.PromptTokenizer``) as a callable."""
-    return PromptTokenizerFn(model_path, max_len)
+def load_prompt_tokenizer(
+    model_path: str | os.PathLike, max_len: int, *, strict: bool = False
+) -> Tokenizer:
+    """The model's tokenizer (``panovla_jax.models.tokenizer.PromptTokenizer``) as a callable;
+    ``strict`` (serving) refuses prompts over ``max_len`` tokens instead of truncating."""
+    return PromptTokenizerFn(model_path, max_len, strict)
 
 
 # -- the model-facing transforms -------------------------------------------------------------

@@ -11,8 +11,11 @@ The raw observation is one robot frame, in the schema the policy server speaks (
 :meth:`Policy.infer` checks it (errors name the key, shape, dtype or NaN at fault, before
 anything runs), applies the injected input transform, samples an action chunk with the KV-cached
 flow sampler (one jitted function, compiled once per batch size), applies the injected output
-transform and returns ``{"actions": float32 [H, 17] absolute (embodiment.ACTION),
-"policy_timing": {stage: milliseconds}}``.
+transform, clamps the chunk into the robot's limits with the embodiment's one clip
+(``embodiment.clip_action``: joint targets inside the joint ranges, grippers rounded to {0, 1},
+base velocity inside the base's limits; the limits are in the metadata) and returns
+``{"actions": float32 [H, 17] absolute (embodiment.ACTION), "policy_timing": {stage:
+milliseconds}, "clamped_values": int}`` (how many action values the clamp changed).
 
 The transforms are injected because ``panovla_jax`` never imports ``data_pipeline``
 (``experiments/serve.py`` wires in ``data_pipeline.transforms``):
@@ -47,6 +50,7 @@ from flax import traverse_util
 from panovla_jax import embodiment
 from panovla_jax.models.observation import Observation
 from panovla_jax.models.panovla import ModelConfig, PanoVLAModel
+from panovla_jax.models.tokenizer import PromptTooLong
 
 # raw observation -> one model sample (the Observation fields, no batch axis)
 InputTransform = Callable[[dict], Mapping]
@@ -56,6 +60,9 @@ OutputTransform = Callable[[np.ndarray, np.ndarray], np.ndarray]
 OBSERVATION_KEYS = ("images", "pano", "state", "prompt")
 # Larger images are refused: nothing a robot camera sends, and a guard against memory blow-ups.
 MAX_IMAGE_SIDE = 8192
+# Longer prompts are refused before tokenising (SentencePiece time grows with the text); an
+# instruction is a sentence. The token cap is the tokenizer's max_len (strict when serving).
+MAX_PROMPT_BYTES = 2048
 
 
 class ObservationError(ValueError):
@@ -154,19 +161,37 @@ def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS)
         raise ObservationError(
             f"'state' must have shape ({embodiment.STATE_DIM},), got {state.shape}"
         )
-    bad = np.flatnonzero(~np.isfinite(state))
+    # Checked after the cast to the model's float32: a finite float64 such as 1e300 overflows.
+    with np.errstate(over="ignore", invalid="ignore"):
+        state32 = state.astype(np.float32)
+    bad = np.flatnonzero(~np.isfinite(state32))
     if bad.size:
         where = ", ".join(f"{embodiment.STATE.names[i]} ({state[i]})" for i in bad)
-        raise ObservationError(f"'state' has non-finite values at {where}")
+        kind = "non-finite" if not np.all(np.isfinite(state[bad])) else "out-of-float32-range"
+        raise ObservationError(f"'state' has {kind} values at {where}")
 
     prompt = obs["prompt"]
     if not isinstance(prompt, str) or not prompt.strip():
         raise ObservationError(f"'prompt' must be a non-empty str, got {_describe(prompt)}")
+    # A character is at least one byte: a long prompt is refused without encoding it.
+    size = len(prompt) if len(prompt) > MAX_PROMPT_BYTES else len(prompt.encode("utf-8", "replace"))
+    if size > MAX_PROMPT_BYTES:
+        raise ObservationError(f"'prompt' is {size} bytes, more than {MAX_PROMPT_BYTES}")
     return {
         "images": checked_images,
         "pano": pano,
-        "state": state.astype(np.float32),
+        "state": state32,
         "prompt": prompt,
+    }
+
+
+def action_limits() -> dict:
+    """The limits every served action is clamped into, for the metadata (JSON-ready)."""
+    return {
+        "lower": [float(v) for v in embodiment.ACTION_LOWER],
+        "upper": [float(v) for v in embodiment.ACTION_UPPER],
+        "clamp": "embodiment.clip_action: each value clipped into [lower, upper]; grippers "
+        "rounded to {0, 1} at 0.5",
     }
 
 
@@ -264,6 +289,9 @@ class Policy:
             "num_steps": self.num_steps,
             "seed": self.seed,
             "observation_keys": list(OBSERVATION_KEYS),
+            "action_limits": action_limits(),
+            "max_prompt_bytes": MAX_PROMPT_BYTES,
+            "max_prompt_tokens": cfg.max_token_len,  # with the state; the strict tokenizer's
         }
         if metadata:
             self.metadata.update(metadata)
@@ -288,7 +316,11 @@ class Policy:
     def infer(self, obs) -> dict:
         """One raw observation → {"actions": f32 [H, 17] absolute, "policy_timing": {...}}."""
         out = self.infer_batch([obs])
-        return {"actions": out["actions"][0], "policy_timing": out["policy_timing"]}
+        return {
+            "actions": out["actions"][0],
+            "policy_timing": out["policy_timing"],
+            "clamped_values": out["clamped_values"],
+        }
 
     def infer_batch(self, observations: Sequence) -> dict:
         """b raw observations → {"actions": f32 [b, H, 17] absolute, "policy_timing": {...}}.
@@ -301,7 +333,7 @@ class Policy:
         t1 = time.perf_counter()
         actions = np.asarray(jax.device_get(self.sample(batch)), np.float32)  # [b, H, A]
         t2 = time.perf_counter()
-        absolute = self.finish(actions, states)
+        absolute, clamped = self.finish_clamped(actions, states)
         t3 = time.perf_counter()
         timing = {
             "infer_ms": _ms(t3 - t0),
@@ -309,7 +341,7 @@ class Policy:
             "sample_ms": _ms(t2 - t1),
             "output_ms": _ms(t3 - t2),
         }
-        return {"actions": absolute, "policy_timing": timing}
+        return {"actions": absolute, "policy_timing": timing, "clamped_values": clamped}
 
     def prepare_batch(self, observations: Sequence) -> tuple[Observation, np.ndarray]:
         """Check and transform b raw observations: (model Observation [b, ...], raw states
@@ -326,7 +358,14 @@ class Policy:
                 if len(observations) == 1:
                     raise
                 raise ObservationError(f"observation {i}: {e}") from None
-        samples = [_check_sample(self._input_transform(obs), self._expected) for obs in checked]
+        samples = []
+        for i, obs in enumerate(checked):
+            try:
+                sample = self._input_transform(obs)
+            except PromptTooLong as e:
+                where = "" if len(checked) == 1 else f"observation {i}: "
+                raise ObservationError(f"{where}'prompt': {e}") from None
+            samples.append(_check_sample(sample, self._expected))
         batch = jax.tree.map(lambda *xs: np.stack(xs), *samples)
         states = np.stack([obs["state"] for obs in checked])  # [b, 17]
         return Observation.from_dict(batch), states
@@ -339,14 +378,20 @@ class Policy:
         return self._sample(self._params, self._rng, observation)
 
     def finish(self, actions: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """Model chunks [b, H, A] → absolute actions f32 [b, H, 17], checked finite."""
+        """Model chunks [b, H, A] → absolute actions f32 [b, H, 17], checked finite and clamped
+        into the robot's limits (``embodiment.clip_action``)."""
+        return self.finish_clamped(actions, states)[0]
+
+    def finish_clamped(self, actions: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, int]:
+        """:meth:`finish` and the number of action values the clamp changed."""
         absolute = np.asarray(self._output_transform(actions, states), np.float32)
         expected = (states.shape[0], self.config.action_horizon, embodiment.ACTION_DIM)
         if absolute.shape != expected:
             raise PolicyError(f"output_transform returned shape {absolute.shape}, not {expected}")
         if not np.all(np.isfinite(absolute)):
             raise PolicyError("the model produced non-finite actions; nothing is sent to the robot")
-        return absolute
+        clamped = embodiment.clip_action(absolute)
+        return clamped, int(np.count_nonzero(clamped != absolute))
 
     def warmup(self, batch_sizes: Sequence[int] = (1,)) -> dict[int, float]:
         """Compile the sampler for each batch size by running the whole path once.
@@ -375,6 +420,12 @@ def checkpoint_steps_dir(directory: str | os.PathLike) -> Path:
     if not directory.exists():
         raise FileNotFoundError(f"checkpoint directory {directory} does not exist")
     return directory / "checkpoints" if (directory / "checkpoints").is_dir() else directory
+
+
+def _run_name(steps_dir: Path) -> str:
+    """``runs/<name>/checkpoints`` → ``<name>``; a bare steps folder → its own name."""
+    steps_dir = Path(steps_dir).resolve()
+    return steps_dir.parent.name if steps_dir.name == "checkpoints" else steps_dir.name
 
 
 def model_config_from_meta(meta: Mapping, *, where: str = "checkpoint") -> ModelConfig:
@@ -456,5 +507,6 @@ def load_policy(
         output_transform=output_transform,
         num_steps=num_steps,
         seed=seed,
-        metadata={"checkpoint": str(directory), "step": int(meta.get("step", -1))},
+        # The run's name, not its path: metadata goes to every client.
+        metadata={"checkpoint": _run_name(directory), "step": int(meta.get("step", -1))},
     )

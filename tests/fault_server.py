@@ -12,6 +12,10 @@ from __future__ import annotations
 import itertools
 import os
 import sys
+from pathlib import Path
+
+# Run as a script: import this checkout's packages, not whichever the venv installed.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 

@@ -124,7 +124,9 @@ def test_chunks_are_absolute_deterministic_and_compiled_once(policy):
     model_actions, state = policy._output_transform.calls[-1]
     assert model_actions.shape == (1, H, support.MODEL.action_dim)
     np.testing.assert_array_equal(state[0], obs["state"])
-    np.testing.assert_array_equal(policy._output_transform.fn(model_actions, state)[0], actions)
+    # ... clamped into the robot's limits by the embodiment's one clip.
+    sent = embodiment.clip_action(policy._output_transform.fn(model_actions, state)[0])
+    np.testing.assert_array_equal(sent, actions)
 
     # Same observation, same chunk: the noise is fixed per request, not advanced per call.
     other = policy.infer(support.raw_observation(1))["actions"]
@@ -187,3 +189,73 @@ def test_params_of_another_model_are_refused_naming_the_leaf(tokenizer, tmp_path
     )  # fmt: skip
     with pytest.raises(ValueError, match=r"pano_adapter/.*has shape"):
         load_policy(run, lambda meta, cfg: (None, None))
+
+
+def _f64_overflow(obs):
+    obs["state"] = obs["state"].astype(np.float64)
+    obs["state"][embodiment.STATE.index("base_x")] = 1e300
+
+
+CAST_AND_PROMPT = [
+    ("float64 overflowing float32", _f64_overflow, ["'state'", "float32", "base_x", "1e+300"]),
+    ("prompt bytes", lambda o: o.update(prompt="x" * 5_000_000), ["'prompt'", "5000000 bytes"]),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "name, edit, expected", CAST_AND_PROMPT, ids=[b[0] for b in CAST_AND_PROMPT]
+)
+def test_state_is_checked_after_the_cast_and_long_prompts_are_refused(
+    transforms, name, edit, expected
+):
+    pol = _policy(transforms)
+    with pytest.raises(ObservationError) as err:
+        pol.infer(_bad(edit))
+    for part in expected:
+        assert part in str(err.value), (name, str(err.value))
+    assert pol._input_transform.calls == []
+
+
+def test_a_prompt_over_the_token_cap_is_an_observation_error(transforms, tokenizer, caplog):
+    from data_pipeline.transforms import load_prompt_tokenizer
+    from experiments.serve import ServingInputTransform
+
+    strict = load_prompt_tokenizer(tokenizer, support.MODEL.max_token_len, strict=True)
+    input_t, output_t = transforms
+    input_t = ServingInputTransform(dataclasses.replace(input_t.transform, tokenizer=strict))
+    pol = Policy(PanoVLAModel(support.MODEL), support.random_params(support.MODEL),
+                 input_transform=input_t, output_transform=output_t)  # fmt: skip
+    secret = "wipe " * 300  # under the byte cap, far over 128 tokens
+    with pytest.raises(ObservationError, match=r"'prompt': prompt is \d+ tokens .* at most 128"):
+        pol.infer({**support.raw_observation(0), "prompt": secret})
+    assert "wipe wipe" not in caplog.text
+
+
+class _Wild:
+    """An output transform returning actions outside every limit."""
+
+    def __call__(self, actions, state):
+        out = np.zeros((actions.shape[0], H, embodiment.ACTION_DIM), np.float32)
+        out[..., 0] = 5.0  # left_joint1 beyond +2.618
+        out[..., 2] = 1.0  # left_joint3 beyond 0
+        out[..., embodiment.ACTION.gripper] = (-0.52, 0.7)
+        out[..., embodiment.ACTION.base] = (0.1, -9.0, 0.2)
+        return out
+
+
+def test_served_actions_are_clamped_into_the_limits_and_counted(transforms):
+    input_t, _ = transforms
+    pol = Policy(PanoVLAModel(support.MODEL), support.random_params(support.MODEL),
+                 input_transform=input_t, output_transform=_Wild())  # fmt: skip
+    out = pol.infer(support.raw_observation(0))
+    a = out["actions"]
+    assert np.all(a >= embodiment.ACTION_LOWER) and np.all(a <= embodiment.ACTION_UPPER)
+    np.testing.assert_array_equal(a[:, embodiment.ACTION.gripper], [[0.0, 1.0]] * H)
+    assert a[0, 0] == pytest.approx(2.618) and a[0, 2] == 0.0
+    assert a[0, embodiment.ACTION.base].tolist() == pytest.approx([0.1, -1.5, 0.2])
+    # joint1, joint3, both grippers, v_y: 5 values per step were changed by the clamp.
+    assert out["clamped_values"] == 5 * H
+    limits = pol.metadata["action_limits"]
+    assert limits["lower"][embodiment.ACTION.index("base_vy")] == -1.5
+    assert limits["upper"][embodiment.ACTION.index("left_gripper_cmd")] == 1.0
+    assert "clip_action" in limits["clamp"] and "{0, 1}" in limits["clamp"]

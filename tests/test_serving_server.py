@@ -268,3 +268,75 @@ def test_eight_concurrent_clients_all_get_well_formed_replies(server, observatio
         f"\n{clients} clients x {per_client} requests on loopback (tiny model, CPU): "
         f"p50 {p50:.1f} ms, p99 {p99:.1f} ms, {len(latencies) / wall:.1f} requests/s"
     )
+
+
+def test_metadata_states_the_caps_and_limits_and_no_absolute_path(policy):
+    meta = {**policy.metadata, "tokenizer_source": str(REPO / "runs" / "x" / "tokenizer.model")}
+    with ServerThread(PolicyServer(policy, port=0, metadata=meta, max_message_bytes=2**20)) as srv:
+        with PolicyClient(srv.address) as client:
+            got = client.metadata
+            reply = client.infer(support.raw_observation(0))
+    assert got["tokenizer_source"] == "tokenizer.model"
+    assert not [v for v in _strings(got) if v.startswith("/")]
+    assert got["max_message_bytes"] == 2**20
+    assert (
+        got["max_prompt_bytes"] == 2048 and got["max_prompt_tokens"] == support.MODEL.max_token_len
+    )
+    assert len(got["action_limits"]["lower"]) == embodiment.ACTION_DIM
+    assert reply["server_timing"]["clamped_values"] >= 0
+
+
+def _strings(tree):
+    if isinstance(tree, dict):
+        for v in tree.values():
+            yield from _strings(v)
+    elif isinstance(tree, list):
+        for v in tree:
+            yield from _strings(v)
+    elif isinstance(tree, str):
+        yield tree
+
+
+def _latencies_ms(address: str, obs: dict, n: int) -> np.ndarray:
+    with PolicyClient(address) as client:
+        client.infer(obs)
+        took = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            client.infer(obs, timeout=30)
+            took.append((time.perf_counter() - t0) * 1000.0)
+    return np.array(took)
+
+
+def test_no_client_stalls_the_others_with_a_huge_message_or_prompt(policy, observations):
+    """A 200 MB message and a 5 MB prompt, each sent every 0.5 s by another process, leave a
+    well-formed client's p99 within 2x its idle value. The idle p99 is the larger of one
+    measured before and one after (on a shared 2-core machine it alone varies ~2x between
+    windows); no request may take half a second (the stalls this guards against took 4-10 s).
+    """
+    n = 100
+    with ServerThread(PolicyServer(policy, port=0)) as srv:
+        before = _latencies_ms(srv.address, observations[0], n)
+        hostile = subprocess.Popen(
+            [sys.executable, str(REPO / "tests" / "hostile_clients.py"), srv.address, "10", "0.5"],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            time.sleep(3.0)  # both hostile clients at it (the 200 MB message is being built)
+            loaded = _latencies_ms(srv.address, observations[0], n)
+            out, err = hostile.communicate(timeout=60)
+        finally:
+            hostile.kill()
+        after = _latencies_ms(srv.address, observations[0], n)
+        counts = json.loads(out.strip().splitlines()[-1])
+        stats = srv.server.stats
+    assert hostile.returncode == 0, err[-2000:]
+    assert counts["big"] >= 2 and counts["big_closed"] == counts["big"]
+    assert counts["prompt"] >= 2 and counts["prompt_refused"] == counts["prompt"]
+    assert stats.errors >= counts["prompt_refused"]
+    idle = max(np.percentile(before, 99), np.percentile(after, 99))
+    p99 = np.percentile(loaded, 99)
+    print(f"third client p99: idle {idle:.1f} ms, under the hostile clients {p99:.1f} ms "
+          f"(max {loaded.max():.1f} ms)")  # fmt: skip
+    assert loaded.max() < 500.0
+    assert p99 <= 2.0 * idle, (idle, p99)

@@ -4,6 +4,11 @@ The normalised state (in [-1, 1]) is discretised into 256 bins and written into 
 ``"Task: {instruction}, State: {bins};\\nAction: "``, which is tokenised with a SentencePiece
 model (the PaliGemma tokenizer when the user has it) with BOS, right-padded to a fixed length.
 Tokenisation belongs to the input transforms, not to the model, so this runs in numpy.
+
+A prompt longer than ``max_len`` tokens is truncated (training data), or refused with
+:class:`PromptTooLong` when the tokenizer is ``strict`` (serving: a client learns its prompt
+was cut instead of being answered for a different one). Prompt text never goes to the logs:
+they may hold what an operator typed, and a long prompt would flood them.
 """
 
 from __future__ import annotations
@@ -46,10 +51,20 @@ def format_prompt(instruction: str, state_bins: Sequence[int]) -> str:
     return f"Task: {clean_instruction(instruction)}, State: {state_text};\nAction: "
 
 
-class PromptTokenizer:
-    """SentencePiece tokenizer of π0.5 prompts into fixed-length ids and masks."""
+class PromptTooLong(ValueError):
+    """A prompt over the strict tokenizer's ``max_len`` tokens; the message gives both counts."""
 
-    def __init__(self, model_path: str | os.PathLike, max_len: int = DEFAULT_MAX_LEN):
+
+class PromptTokenizer:
+    """SentencePiece tokenizer of π0.5 prompts into fixed-length ids and masks.
+
+    ``strict``: refuse prompts over ``max_len`` tokens (:class:`PromptTooLong`) instead of
+    truncating them.
+    """
+
+    def __init__(
+        self, model_path: str | os.PathLike, max_len: int = DEFAULT_MAX_LEN, *, strict: bool = False
+    ):
         path = Path(model_path)
         if not path.is_file():
             raise FileNotFoundError(
@@ -60,6 +75,8 @@ class PromptTokenizer:
             raise ValueError(f"PromptTokenizer: max_len must be >= 1; got {max_len}")
         self.model_path = path
         self.max_len = max_len
+        self.strict = strict
+        self._warned = False
         self._sp = spm.SentencePieceProcessor(model_file=str(path))
         if self._sp.bos_id() < 0:
             raise ValueError(f"SentencePiece model {path} defines no BOS token")
@@ -90,12 +107,19 @@ class PromptTokenizer:
         prompt = format_prompt(instruction, discretize_state(state_normalized))
         tokens = self.encode(prompt)
         if len(tokens) > self.max_len:
-            logger.warning(
-                "Prompt is %d tokens, more than max_len=%d; truncating: %r",
-                len(tokens),
-                self.max_len,
-                prompt,
-            )
+            if self.strict:
+                raise PromptTooLong(
+                    f"prompt is {len(tokens)} tokens with the state; the model takes at most "
+                    f"{self.max_len}"
+                )
+            if not self._warned:  # once per tokenizer: this runs per sample
+                logger.warning(
+                    "a prompt is %d tokens, more than max_len=%d; truncating (further "
+                    "truncations are not logged)",
+                    len(tokens),
+                    self.max_len,
+                )
+                self._warned = True
             tokens = tokens[: self.max_len]
         ids = np.zeros(self.max_len, dtype=np.int32)
         mask = np.zeros(self.max_len, dtype=bool)

@@ -16,9 +16,17 @@ Compatible with ``openpi_client.websocket_client_policy.WebsocketClientPolicy``:
 4. ``GET /healthz`` over plain HTTP on the same port answers ``200 OK`` (the server listens
    only once the policy is warm).
 
-Decoding and validation run on the event loop (they are cheap) so bad input is answered at
-once; inference runs on a thread pool, so a slow request never stalls other connections, pings
-or health checks. A client that disconnects mid-request only loses its own reply.
+Nothing that grows with a message runs on the event loop: decoding and validation run on a
+decode thread, inference on a pool of inference threads, so a huge message or a slow request
+never stalls other connections, pings or health checks. Messages over ``max_message_bytes``
+are refused by the websocket layer from the frame header, and the socket is dropped at once,
+so the payload is never read; the cap is in the metadata (``max_message_bytes``). A client
+that disconnects mid-request only loses its own reply. Prompts are never logged.
+
+The metadata sent to clients carries no absolute paths of the server's machine: a string that
+is an absolute path is sent as its last component (:func:`public_metadata`). Each reply's
+``server_timing`` has ``clamped_values``: how many action values the policy's clamp into the
+robot's limits changed (``panovla_jax.policy``).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import concurrent.futures
 import dataclasses
 import http
 import logging
+import os
 import threading
 import time
 import typing
@@ -41,8 +50,20 @@ from panovla_jax.serving import protocol
 log = logging.getLogger(__name__)
 
 HEALTH_PATH = "/healthz"
-# Incoming messages larger than this close the connection (code 1009): several full-HD frames fit.
-DEFAULT_MAX_MESSAGE_BYTES = 256 * 2**20
+# Incoming messages larger than this close the connection (code 1009): three full-HD local views
+# and a 4096 x 8192 panorama (~118 MB raw) fit; a 200 MB message does not.
+DEFAULT_MAX_MESSAGE_BYTES = 128 * 2**20
+
+
+def public_metadata(value):
+    """A metadata tree with every absolute path string replaced by its last component."""
+    if isinstance(value, dict):
+        return {k: public_metadata(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [public_metadata(v) for v in value]
+    if isinstance(value, str) and (os.path.isabs(value) or value.startswith("~")):
+        return os.path.basename(value.rstrip("/")) or value
+    return value
 
 
 class ServedPolicy(typing.Protocol):
@@ -92,7 +113,9 @@ class PolicyServer:
         self.host = host
         self.requested_port = int(port)
         self.port: int | None = None  # the bound port, once listening
-        self._metadata = protocol.packb(dict(metadata or {}))  # fails early if not encodable
+        public = public_metadata(dict(metadata or {}))
+        public["max_message_bytes"] = int(max_message_bytes)
+        self._metadata = protocol.packb(public)  # fails early if not encodable
         self._workers = workers
         self._max_message_bytes = max_message_bytes
         self.stats = ServerStats()
@@ -137,25 +160,34 @@ class PolicyServer:
                     self._count(replies=1)
                 else:
                     self._count(errors=1)
-        except websockets.ConnectionClosed:
-            pass
+        except websockets.ConnectionClosed as e:
+            if e.sent is not None and e.sent.code == websockets.CloseCode.MESSAGE_TOO_BIG:
+                # Drop the socket: websockets would otherwise read (and discard) the rest of
+                # the oversized message on the event loop until the client stops sending.
+                ws.transport.abort()
+                log.warning("client %s sent a message over %d bytes; dropped", peer,
+                            self._max_message_bytes)  # fmt: skip
         finally:
             self._count(open_connections=-1)
             log.info("client %s disconnected", peer)
+
+    def _decode_and_validate(self, message: bytes):
+        """On the decode thread: the observation, or DecodeError / ObservationError."""
+        obs = protocol.unpackb(message)
+        self.policy.validate(obs)
+        return obs
 
     async def _answer(self, loop, message, start: float, prev_total_ms):
         """(reply, ok): packed bytes for a served request, else the error text."""
         if isinstance(message, str):
             return "undecodable message: expected a binary msgpack message, got text", False
         try:
-            obs = protocol.unpackb(message)
+            obs = await loop.run_in_executor(self._decoder, self._decode_and_validate, message)
         except protocol.DecodeError as e:
             return f"undecodable message: {e}", False
-        decoded = time.perf_counter()
-        try:
-            self.policy.validate(obs)
         except ObservationError as e:
             return f"invalid observation: {e}", False
+        decoded = time.perf_counter()
         try:
             result = await loop.run_in_executor(self._executor, self.policy.infer, obs)
         except ObservationError as e:
@@ -171,6 +203,7 @@ class PolicyServer:
         if prev_total_ms is not None:
             timing["prev_total_ms"] = prev_total_ms
         reply = dict(result)
+        timing["clamped_values"] = int(reply.pop("clamped_values", 0))
         reply["server_timing"] = timing
         try:
             return protocol.packb(reply), True
@@ -184,6 +217,8 @@ class PolicyServer:
         self._executor = concurrent.futures.ThreadPoolExecutor(
             self._workers, thread_name_prefix="policy"
         )
+        # Decode threads: a huge message is decoded there instead of blocking the loop.
+        self._decoder = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="decode")
         try:
             async with serve(
                 self._handle,
@@ -203,6 +238,7 @@ class PolicyServer:
                     await stop.wait()
         finally:
             self._executor.shutdown(wait=True, cancel_futures=True)
+            self._decoder.shutdown(wait=True, cancel_futures=True)
 
     def serve_forever(self, ready=None) -> None:
         """Blocking: serve until interrupted (Ctrl-C or SIGTERM)."""
