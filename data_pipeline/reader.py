@@ -229,9 +229,18 @@ class Dataset:
         path = self.root / self._shards[s]["lowdim"]
         try:
             with np.load(path) as z:
-                return {k: z[k] for k in ("state", "action", "timestamp", "episode", "frame")}
+                low = {k: z[k] for k in ("state", "action", "timestamp", "episode", "frame")}
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:
             raise DatasetError(f"{path}: low-dim sidecar does not load: {e}") from e
+        for key in ("state", "action", "timestamp"):
+            finite = np.isfinite(low[key]).reshape(len(low[key]), -1).all(axis=1)
+            if not finite.all():
+                r = int(np.flatnonzero(~finite)[0])
+                raise DatasetError(
+                    f"{path}: record {r} (episode {int(low['episode'][r])} frame "
+                    f"{int(low['frame'][r])}) has a non-finite {key}"
+                )
+        return low
 
     def _first_bad_record(self, s: int, lo: int, hi: int) -> int:
         """Which record of shard ``s`` in [lo, hi) fails to read (for the error message)."""

@@ -19,6 +19,8 @@ import cv2
 import msgpack
 import numpy as np
 
+from panovla_jax import embodiment
+
 MAGIC = b"PVF1"
 _HEADER = struct.Struct("<4sI")
 IMAGE_FORMATS = ("jpeg", "png")
@@ -102,6 +104,15 @@ def encode_frame(
     return _HEADER.pack(MAGIC, zlib.crc32(payload)) + payload
 
 
+def _check_finite(field: str, x: np.ndarray, names) -> None:
+    bad = np.flatnonzero(~np.isfinite(np.asarray(x, np.float64)))
+    if bad.size:
+        where = ", ".join(
+            f"{names[i] if names is not None and x.ndim == 1 else i} ({x.flat[i]})" for i in bad[:4]
+        )
+        raise RecordError(f"field {field!r} has non-finite values at {where}")
+
+
 def decode_frame(
     record: bytes, *, decode_images: bool = True, reduce: dict[str, int] | None = None
 ) -> dict:
@@ -138,6 +149,15 @@ def decode_frame(
         if isinstance(e, RecordError):
             raise
         raise RecordError(f"payload does not decode: {e!r}") from e
+    # The writer refuses non-finite episodes, but a record written around it (or by an older
+    # tool) checksums fine; a NaN must not reach statistics or training unnoticed.
+    _check_finite("state", out["state"], embodiment.STATE.names)
+    _check_finite("action", out["action"], embodiment.ACTION.names)
+    if not np.isfinite(out["timestamp"]):
+        raise RecordError(f"field 'timestamp' is {out['timestamp']}")
+    for name, value in out["extras"].items():
+        if np.asarray(value).dtype.kind == "f":
+            _check_finite(f"extras[{name!r}]", np.asarray(value), None)
     if decode_images:
         reduce = reduce or {}
         out["images"] = {c: decode_image(data, reduce.get(c, 1)) for c, data in images.items()}

@@ -101,10 +101,25 @@ def compute_norm_stats(
     finish_episode()
 
     binary = embodiment.BINARY_MASK
-    return {
+    stats = {
         "state": summarize(np.concatenate(states), binary),
         "actions": summarize(np.concatenate(actions), binary),
     }
+    check_finite_stats(stats, where=str(dataset.root))
+    return stats
+
+
+def check_finite_stats(stats: dict[str, NormStats], *, where: str) -> None:
+    """DatasetError naming the first non-finite statistic (checked before anything is written,
+    so a good ``norm_stats.json`` is never replaced by NaNs)."""
+    for key, st in stats.items():
+        layout = embodiment.STATE if key == "state" else embodiment.ACTION
+        for field in ("mean", "std", "q01", "q99"):
+            bad = np.flatnonzero(~np.isfinite(getattr(st, field)))
+            if bad.size:
+                raise DatasetError(
+                    f"{where}: {key} {field} is non-finite at {layout.names[bad[0]]}"
+                )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,11 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ds = Dataset(args.dataset)
         stats = compute_norm_stats(ds, action_horizon=args.action_horizon)
-    except DatasetError as e:
+    except DatasetError as e:  # nothing written: a good norm_stats.json stays as it was
         print(f"error: {e}", file=sys.stderr)
         return 1
     out = Path(args.out) if args.out else Path(args.dataset) / NORM_STATS_NAME
-    save_norm_stats(out, stats)
+    save_norm_stats(out, stats)  # atomic: a reader sees the old file or the new one
     for key, layout in (("state", embodiment.STATE), ("actions", embodiment.ACTION)):
         st = stats[key]
         print(f"{key}:")

@@ -6,13 +6,22 @@ Usage::
         w.add_episode(episode)
 
 Nothing reaches the disk for an episode until it has passed :meth:`Episode.validate` and the
-dataset's feature check, and the manifest is replaced atomically at :meth:`close`, so a rejected
-episode or a crash leaves the dataset as it was (new shard files of a crashed run are not listed
-in the manifest and are ignored).
+dataset's feature check. Each finished episode is durable at once (``durable=True``, the
+default): its shard is closed and the manifest replaced atomically right after it, so a run
+killed at any point (SIGKILL included) keeps every episode that finished, and the directory
+opens as a dataset and takes ``append=True``. The price is that shards end at episode
+boundaries (``shard_size`` is then an upper bound). With ``durable=False`` shards are filled to
+``shard_size`` across episodes and the manifest is written only at :meth:`close`.
+
+Either way a rejected episode or a crash mid-episode leaves the listed dataset as it was: new
+shard files of an unfinished episode are not listed in the manifest and are ignored (reported
+as ``orphans``). A directory holding shard files but no manifest (a crash before the first
+episode finished, without durability) is refused with a message saying what to do.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -27,6 +36,8 @@ from data_pipeline.schema import Episode
 # One record per chunk: a frame is read alone, and its JPEG bytes gain nothing from compression.
 _WRITER_OPTIONS = "group_size:1,uncompressed"
 
+log = logging.getLogger(__name__)
+
 
 class DatasetWriter:
     """Context manager that adds episodes to a dataset root (created, or appended with append)."""
@@ -39,6 +50,7 @@ class DatasetWriter:
         image_format: str = "jpeg",  # "jpeg" or "png" (lossless)
         jpeg_quality: int = 95,  # 1..100, for image_format="jpeg"
         append: bool = False,  # add to an existing dataset instead of creating one
+        durable: bool = True,  # commit (shard + manifest) after every finished episode
     ):
         if shard_size < 1:
             raise ValueError(f"shard_size must be >= 1 frame, got {shard_size}")
@@ -52,7 +64,8 @@ class DatasetWriter:
         if manifest_path.exists():
             if not append:
                 raise FileExistsError(
-                    f"{self.root} already holds a dataset; pass append=True to add episodes"
+                    f"{self.root} already holds a dataset; pass append=True (collect: "
+                    "--append) to add episodes, or choose a new directory"
                 )
             Dataset(self.root)  # refuse to append to a dataset whose shards disagree
             self._manifest = mf.read_manifest(self.root)
@@ -64,11 +77,29 @@ class DatasetWriter:
             self._jpeg_quality = jpeg_quality
         else:
             if self.root.exists() and any(self.root.iterdir()):
+                shards = sorted(p.name for p in self.root.glob("shard-*"))
+                if shards:
+                    raise FileExistsError(
+                        f"{self.root} holds {len(shards)} shard file(s) but no manifest: a "
+                        "run stopped before its first episode was committed, so nothing in it "
+                        "is a dataset; delete the directory (or its shard-* files) and rerun"
+                    )
                 raise FileExistsError(f"{self.root} is not empty and holds no manifest")
             self.root.mkdir(parents=True, exist_ok=True)
             self._manifest = mf.new_manifest(image_format, jpeg_quality)
             self._jpeg_quality = jpeg_quality
         self._image_format = image_format
+        self._durable = durable
+        listed = {f for sh in self._manifest["shards"] for f in (sh["file"], sh["lowdim"])}
+        # Shard files no manifest lists: an unfinished episode of an interrupted run.
+        self.orphans = sorted(
+            p.name for p in self.root.glob("shard-*") if p.name not in listed and p.is_file()
+        )
+        if self.orphans:
+            log.warning(
+                "%s: %d shard file(s) of an unfinished episode are not in the manifest and are "
+                "ignored (%s ...)", self.root, len(self.orphans), self.orphans[0],
+            )  # fmt: skip
         self._new_episodes: list[dict] = []
         self._new_shards: list[dict] = []
         self._next_shard_number = self._first_free_shard_number()
@@ -112,6 +143,9 @@ class DatasetWriter:
             raise
         self._manifest["features"] = features
         self._new_episodes.append(mf.episode_entry(ep, index, start))
+        if self._durable:
+            self._finish_shard()
+            self._commit()
         return index
 
     def close(self) -> None:
@@ -122,6 +156,10 @@ class DatasetWriter:
         if self._failed is not None:
             return
         self._finish_shard()
+        self._commit()
+
+    def _commit(self) -> None:
+        """List the finished shards and episodes in the manifest (atomic replace)."""
         if not self._new_episodes:
             return  # nothing added: the manifest (or the absence of one) stays as it was
         m = self._manifest

@@ -76,3 +76,28 @@ def test_cli_writes_openpi_layout_beside_the_manifest(dataset, capsys):
 def test_cli_error_is_a_message(tmp_path, capsys):
     assert main([str(tmp_path)]) == 1
     assert "no manifest" in capsys.readouterr().err
+
+
+def test_stats_never_replace_good_statistics_with_non_finite_ones(tmp_path, capsys):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_data_writer import _rewrite_record
+
+    root = tmp_path / "ds"
+    with DatasetWriter(root) as w:
+        w.add_episode(synthetic_episode(np.random.default_rng(0), num_frames=20))
+    assert main([str(root)]) == 0
+    good = (root / "norm_stats.json").read_bytes()
+
+    def inf_action(fr):
+        fr["action"] = fr["action"].copy()
+        fr["action"][embodiment.ACTION.index("base_vx")] = np.inf
+
+    _rewrite_record(root, 3, inf_action)
+    capsys.readouterr()
+    assert main([str(root)]) == 1
+    err = capsys.readouterr().err
+    assert "record 3" in err and "base_vx" in err and "Traceback" not in err
+    assert (root / "norm_stats.json").read_bytes() == good

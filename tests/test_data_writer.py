@@ -23,7 +23,8 @@ def _snapshot(root):
 
 def test_round_trip_arrays_exact_images_within_jpeg_tolerance(tmp_path):
     eps = _episodes(3, extras=True)
-    with DatasetWriter(tmp_path / "ds", shard_size=17) as w:
+    # Not durable: shards are filled across episodes (durable writers end a shard per episode).
+    with DatasetWriter(tmp_path / "ds", shard_size=17, durable=False) as w:
         assert [w.add_episode(e) for e in eps] == [0, 1, 2]
     ds = Dataset(tmp_path / "ds")
     assert ds.num_episodes == 3
@@ -206,3 +207,99 @@ def test_manifest_disagreeing_with_shards_is_refused(tmp_path):
     shutil.move(gone, tmp_path / "moved")
     with pytest.raises(DatasetError, match=rf"{gone.name}.*missing"):
         Dataset(root)
+
+
+_KILLED_WRITER = """
+import sys
+import numpy as np
+from data_pipeline import DatasetWriter
+from data_pipeline.synthetic import synthetic_episode
+rng = np.random.default_rng(0)
+with DatasetWriter(sys.argv[1], shard_size=1000) as w:
+    for i in range(100):
+        w.add_episode(synthetic_episode(rng, num_frames=60, image_size=(64, 64), pano_height=32))
+        print(i, flush=True)
+"""
+
+
+def test_a_writer_killed_mid_run_keeps_every_finished_episode(tmp_path):
+    import subprocess
+    import sys
+
+    root = tmp_path / "ds"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _KILLED_WRITER, str(root)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        for _ in range(3):
+            assert proc.stdout.readline().strip() != ""
+    finally:
+        proc.kill()  # SIGKILL, mid-way through the fourth episode at the latest
+        proc.wait()
+    ds = Dataset(root)
+    kept = ds.num_episodes
+    assert kept >= 3 and ds.num_frames == 60 * kept
+    ds.episode(kept - 1)  # reads back whole
+    # The run resumes with append: the new episode follows the kept ones.
+    rng = np.random.default_rng(1)
+    with DatasetWriter(root, append=True) as w:
+        ep = synthetic_episode(rng, num_frames=12, image_size=(64, 64), pano_height=32)
+        assert w.add_episode(ep) == kept
+    assert Dataset(root).num_episodes == kept + 1
+    # A plain rerun is refused with a message that says what to pass.
+    with pytest.raises(FileExistsError, match="append=True .*--append"):
+        DatasetWriter(root)
+
+
+def test_shards_without_a_manifest_are_refused_saying_what_to_do(tmp_path):
+    root = tmp_path / "ds"
+    with DatasetWriter(root, durable=False) as w:
+        w.add_episode(_episodes(1)[0])
+    (root / MANIFEST_NAME).unlink()  # as a non-durable run killed before close leaves it
+    for append in (False, True):
+        with pytest.raises(FileExistsError, match=r"2 shard file\(s\) but no manifest.*delete"):
+            DatasetWriter(root, append=append)
+
+
+def _rewrite_record(root, index, edit):
+    """Replace record ``index`` of shard 0 by an edited copy with a valid checksum (a record
+    written around the writer's checks)."""
+    from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
+
+    from data_pipeline.records import decode_frame, encode_frame
+
+    shard = root / Dataset(root).manifest["shards"][0]["file"]
+    reader = ArrayRecordReader(str(shard))
+    records = reader.read(0, reader.num_records())
+    reader.close()
+    fr = decode_frame(records[index], decode_images=False)
+    edit(fr)
+    records[index] = encode_frame(
+        episode=fr["episode_index"], frame=fr["frame_index"], timestamp=fr["timestamp"],
+        state=fr["state"], action=fr["action"], images=fr["images"], pano=fr["pano"],
+        extras=fr["extras"],
+    )  # fmt: skip
+    writer = ArrayRecordWriter(str(shard), "group_size:1,uncompressed")
+    for r in records:
+        writer.write(r)
+    writer.close()
+    return shard
+
+
+def test_a_non_finite_record_is_refused_naming_it(tmp_path):
+    root = tmp_path / "ds"
+    with DatasetWriter(root) as w:
+        w.add_episode(_episodes(1)[0])
+
+    def nan_joint(fr):
+        fr["state"] = fr["state"].copy()
+        fr["state"][embodiment.STATE.index("left_joint2")] = np.nan
+
+    shard = _rewrite_record(root, 5, nan_joint)
+    ds = Dataset(root)
+    with pytest.raises(
+        DatasetError, match=rf"{shard.name}: record 5 .*'state'.*left_joint2 \(nan\)"
+    ):
+        ds.frame(5)
+    with pytest.raises(DatasetError, match=rf"{shard.name}: record 5 .*non-finite"):
+        list(ds.iter_frames())
