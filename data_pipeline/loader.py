@@ -35,7 +35,7 @@ from pathlib import Path
 import grain
 import numpy as np
 
-from data_pipeline.manifest import NORM_STATS_NAME
+from data_pipeline.manifest import MANIFEST_NAME, NORM_STATS_NAME, DatasetError
 from data_pipeline.reader import Dataset
 from data_pipeline.transforms import (
     AugmentConfig,
@@ -256,21 +256,64 @@ def make_loader(
     return Loader(it, description)
 
 
+def check_dataset_root(path: str | os.PathLike) -> Path:
+    """The dataset root a training config names, or :class:`DatasetError` saying what is wrong
+    (unset, missing, a file, no manifest, no frames) and what to pass instead."""
+    if not str(path):
+        raise DatasetError(
+            "data.dataset is empty: set data.dataset= to a dataset root (the folder holding "
+            "manifest.json, from experiments.collect or data_pipeline.lerobot_io)"
+        )
+    root = Path(path)
+    if not root.exists():
+        raise DatasetError(f"{root}: no such dataset; set data.dataset= to a dataset root")
+    if not root.is_dir():
+        raise DatasetError(
+            f"{root}: a file, not a dataset; data.dataset= must be the folder holding "
+            f"{MANIFEST_NAME}"
+        )
+    if not (root / MANIFEST_NAME).is_file():
+        raise DatasetError(
+            f"{root}: holds no {MANIFEST_NAME}, so it is not a dataset (collect one with "
+            "experiments.collect, or import one with data_pipeline.lerobot_io)"
+        )
+    ds = Dataset(root)  # a corrupt manifest or shard list is a DatasetError naming the file
+    if ds.num_frames == 0:
+        raise DatasetError(f"{root}: the dataset has no episodes; collect some first")
+    return root
+
+
 def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, NormStats]]:
     """The loader of a training config for this JAX process, and the norm stats it uses.
+
+    Every problem with the data (dataset, norm stats, tokenizer, a corrupt file) is a
+    :class:`~data_pipeline.manifest.DatasetError` naming the path and what to do: the one type
+    a CLI catches and prints.
 
     Reads ``cfg.data`` (dataset, norm_stats, tokenizer, num_workers, augment), ``cfg.model``
     (image_size, pano_size, action_horizon, action_dim, max_token_len) and ``cfg.seed``.
     Empty paths default to ``<dataset>/norm_stats.json`` and ``<dataset>/tokenizer.model``.
     """
     data, model = cfg.data, cfg.model
-    if not data.dataset:
-        raise ValueError("data.dataset is empty: set it to a dataset root (holding manifest.json)")
-    root = Path(data.dataset)
-    norm_stats = load_norm_stats(
-        Path(data.norm_stats) if data.norm_stats else root / NORM_STATS_NAME
-    )
+    root = check_dataset_root(data.dataset)
+    stats_path = Path(data.norm_stats) if data.norm_stats else root / NORM_STATS_NAME
+    try:
+        norm_stats = load_norm_stats(stats_path)
+    except FileNotFoundError:
+        raise DatasetError(
+            f"{stats_path}: no norm stats; run `python -m data_pipeline.stats {root}` first"
+            + ("" if not data.norm_stats else " or fix data.norm_stats=")
+        ) from None
+    except ValueError as e:
+        raise DatasetError(
+            f"{e}; rerun `python -m data_pipeline.stats {root}` (or pass data.norm_stats=)"
+        ) from None
     tokenizer_path = Path(data.tokenizer) if data.tokenizer else root / TOKENIZER_NAME
+    if not tokenizer_path.is_file():
+        raise DatasetError(
+            f"{tokenizer_path}: no prompt tokenizer; pass data.tokenizer=FILE (a SentencePiece "
+            "model)"
+        )
     loader = make_loader(
         root,
         batch_size=local_batch_size,

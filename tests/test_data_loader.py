@@ -1,6 +1,7 @@
 """The grain loader: batch structure, exact resume in a fresh process, sharding, workers."""
 
 import json
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -10,6 +11,13 @@ import pytest
 
 from data_pipeline import DatasetWriter
 from data_pipeline.loader import make_loader
+from data_pipeline.manifest import (
+    MANIFEST_NAME,
+    NORM_STATS_NAME,
+    DatasetError,
+    new_manifest,
+    write_json_atomic,
+)
 from data_pipeline.synthetic import synthetic_episode
 from panovla_jax import embodiment
 
@@ -261,7 +269,34 @@ def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp
     want = PromptTokenizer(model_path, 48).tokenize("please move pen to the left", state)
     got = tok("please move pen to the left", state)
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
-    with pytest.raises(ValueError, match="data.dataset is empty"):
+    # Every data problem is one DatasetError naming the path and what to pass.
+    with pytest.raises(DatasetError, match="data.dataset is empty"):
         loader_for_training(Cfg(Data(dataset="", tokenizer="")), 2)
-    with pytest.raises(FileNotFoundError, match="SentencePiece model not found"):
+    with pytest.raises(DatasetError, match=r"tokenizer.model: no prompt tokenizer; pass data.tok"):
         loader_for_training(Cfg(Data(dataset=str(dataset), tokenizer="")), 2)
+    tok = str(model_path)
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "empty_dir").mkdir()
+    empty = tmp_path / "no_episodes"
+    empty.mkdir()
+    write_json_atomic(empty / MANIFEST_NAME, new_manifest("jpeg", 95))
+    no_stats = tmp_path / "no_stats"
+    shutil.copytree(dataset, no_stats)
+    (no_stats / NORM_STATS_NAME).unlink()
+    bad_stats = tmp_path / "bad_stats"
+    shutil.copytree(dataset, bad_stats)
+    (bad_stats / NORM_STATS_NAME).write_text("{")
+    cases = [
+        (tmp_path / "missing", "missing: no such dataset; set data.dataset="),
+        (tmp_path / "file", "file: a file, not a dataset; data.dataset= must be the folder"),
+        (tmp_path / "empty_dir", "empty_dir: holds no manifest.json, so it is not a dataset"),
+        (empty, "no_episodes: the dataset has no episodes"),
+        (
+            no_stats,
+            r"norm_stats.json: no norm stats; run `python -m data_pipeline.stats .*no_stats",
+        ),
+        (bad_stats, r"norm_stats.json: not an openpi-style .*rerun `python -m data_pipeline.stats"),
+    ]
+    for root, message in cases:
+        with pytest.raises(DatasetError, match=message):
+            loader_for_training(Cfg(Data(dataset=str(root), tokenizer=tok)), 2)
