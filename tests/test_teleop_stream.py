@@ -151,3 +151,76 @@ def test_udp_receiver_recv_times_out_and_restamps(recording):
         f = rx.recv(timeout=5.0)
     assert f is not None and f.seq == recording.frames[0].seq
     assert before <= f.timestamp <= time.monotonic()
+
+
+def _write_lines(path, recording, edit=None):
+    """The recording saved as plain JSON Lines, with ``edit(lines)`` applied to its text lines."""
+    st.save_recording(path, recording)
+    lines = path.read_text().splitlines()
+    if edit is not None:
+        edit(lines)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _stamp(lineno, value):
+    def edit(lines):
+        msg = json.loads(lines[lineno - 1])
+        msg["t"] = value
+        lines[lineno - 1] = json.dumps(msg)
+
+    return edit
+
+
+def test_every_malformed_file_is_a_file_line_error(tmp_path, recording):
+    good = st.save_recording(tmp_path / "good.jsonl.gz", recording)
+    cases = {}
+    data = good.read_bytes()
+    (tmp_path / "truncated.jsonl.gz").write_bytes(data[: len(data) // 2])
+    cases["truncated.jsonl.gz"] = r"truncated\.jsonl\.gz:\d+: the gzip stream ends early"
+    plain = st.save_recording(tmp_path / "plain.jsonl", recording)
+    (tmp_path / "fake.jsonl.gz").write_bytes(plain.read_bytes())
+    cases["fake.jsonl.gz"] = r"fake\.jsonl\.gz:1: not a gzip file"
+    flipped = bytearray(data)
+    flipped[len(flipped) // 2] ^= 0xFF
+    (tmp_path / "flipped.jsonl.gz").write_bytes(bytes(flipped))
+    cases["flipped.jsonl.gz"] = r"flipped\.jsonl\.gz:\d+: (corrupt gzip data|not UTF-8|not JSON)"
+    raw = plain.read_bytes().split(b"\n")
+    raw[5] = raw[5][:20] + b"\xff\xfe" + raw[5][20:]
+    (tmp_path / "latin.jsonl").write_bytes(b"\n".join(raw))
+    cases["latin.jsonl"] = r"latin\.jsonl:6: not UTF-8 text \(byte 20 of the line is 0xff\)"
+    _write_lines(tmp_path / "nan_first.jsonl", recording, _stamp(2, float("nan")))
+    cases["nan_first.jsonl"] = r"nan_first\.jsonl:2: timestamp 't' is nan"
+    _write_lines(tmp_path / "inf.jsonl", recording, _stamp(40, float("inf")))
+    cases["inf.jsonl"] = r"inf\.jsonl:40: timestamp 't' is inf"
+    t_prev = recording.frames[28].timestamp
+    _write_lines(tmp_path / "future.jsonl", recording, _stamp(31, t_prev + 120.0))
+    cases["future.jsonl"] = r"future\.jsonl:31: timestamp .* is 120\.\d s after .*far-future"
+    header_line = plain.read_text().splitlines()[0]
+    (tmp_path / "header.jsonl").write_text(header_line + "\n")
+    cases["header.jsonl"] = r"header\.jsonl:2: no frames after the header"
+    (tmp_path / "empty.jsonl").write_bytes(b"")
+    cases["empty.jsonl"] = r"empty\.jsonl:1: empty file"
+    for name, pattern in cases.items():
+        with pytest.raises(st.StreamFormatError, match=pattern):
+            st.load_recording(tmp_path / name)
+
+
+def test_usable_oddities_are_warnings_naming_the_line(tmp_path, recording, caplog):
+    t = [f.timestamp for f in recording.frames]
+    path = _write_lines(tmp_path / "odd.jsonl", recording, _stamp(21, t[17]))  # goes back
+    rec = st.load_recording(path)
+    assert len(rec.warnings) == 1 and "odd.jsonl:21: timestamp goes back" in rec.warnings[0]
+    assert "odd.jsonl:21" in caplog.text
+
+
+def test_replay_of_non_finite_stamps_always_ends(recording):
+    frames = list(recording.frames)
+    frames[0] = frames[0].replace(timestamp=float("nan"))
+    frames[7] = frames[7].replace(timestamp=float("inf"))
+    ticks = list(st.RecordedSource(st.TrackerRecording(frames)).ticks(25.0))
+    assert 0 < len(ticks) < 10 * len(frames)
+    assert sum(len(f) for _, f in ticks) == len(frames)
+    all_nan = [f.replace(timestamp=float("nan")) for f in recording.frames[:5]]
+    ticks = list(st.RecordedSource(st.TrackerRecording(all_nan)).ticks(25.0))
+    assert sum(len(f) for _, f in ticks) == 5

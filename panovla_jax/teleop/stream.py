@@ -31,7 +31,11 @@ Sources:
 - A recording file (:func:`save_recording` / :func:`load_recording`): JSON Lines, first line a
   header ``{"format": "panovla-teleop-tracks", "version": 1, "meta": {...}}``, then one message
   per line; ``.gz`` suffix → gzip. :class:`RecordedSource` replays it at real time (optionally
-  scaled) or as fast as possible.
+  scaled) or as fast as possible. Every problem of a file (not gzip, truncated gzip, not UTF-8,
+  not JSON, a bad field, a non-finite timestamp, a far-future stamp that would hold the rest of
+  the replay, no frames) is a :class:`StreamFormatError` reading ``FILE:LINE: what``; usable
+  oddities (timestamps going back, long gaps) are :attr:`TrackerRecording.warnings` of the same
+  form, also logged.
 - A live :class:`UdpReceiver` on a local UDP socket: one message per datagram, JSON (first byte
   ``{``) or msgpack (anything else); :class:`UdpSender` is the matching sender.
 """
@@ -41,9 +45,11 @@ from __future__ import annotations
 import dataclasses
 import gzip
 import json
+import logging
 import math
 import socket
 import time
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol
@@ -71,6 +77,13 @@ BUTTON_MENU = 1 << 3
 
 FILE_FORMAT = "panovla-teleop-tracks"
 FILE_VERSION = 1
+# A stamp more than this ahead of its predecessor, with the next frame back before it, is a
+# far-future stamp (a clock glitch): replayed, it would hold every later frame behind it.
+FAR_FUTURE_S = 1.0
+# A forward gap longer than this (the sender paused) is reported as a warning.
+LONG_GAP_S = 1.0
+
+log = logging.getLogger(__name__)
 
 
 class StreamFormatError(ValueError):
@@ -273,6 +286,8 @@ class TrackerRecording:
 
     frames: list[TrackerFrame]  # time-ordered (as sent; may contain faults on purpose)
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)  # e.g. rate_hz, operator
+    # "FILE:LINE: what" of usable oddities found on load (out-of-order stamps, long gaps)
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def duration(self) -> float:
@@ -299,33 +314,120 @@ def save_recording(path: str | Path, recording: TrackerRecording) -> Path:
     return path
 
 
+def _raw_lines(path: Path) -> Iterator[tuple[int, bytes]]:
+    """(line number, bytes) of a file, gunzipped for ``.gz``; gzip faults → StreamFormatError."""
+    opener = gzip.open if path.suffix == ".gz" else open
+    lineno = 0
+    try:
+        with opener(path, "rb") as f:
+            for lineno, raw in enumerate(f, start=1):
+                yield lineno, raw
+    except gzip.BadGzipFile as e:
+        if lineno == 0:
+            raise StreamFormatError(f"{path}:1: not a gzip file (named .gz)") from None
+        raise StreamFormatError(f"{path}:{lineno + 1}: corrupt gzip data ({e})") from None
+    except EOFError:
+        raise StreamFormatError(
+            f"{path}:{lineno + 1}: the gzip stream ends early (a truncated file)"
+        ) from None
+    except (zlib.error, OSError) as e:
+        raise StreamFormatError(f"{path}:{lineno + 1}: corrupt gzip data ({e})") from None
+
+
+def _text(path: Path, lineno: int, raw: bytes) -> str:
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise StreamFormatError(
+            f"{path}:{lineno}: not UTF-8 text (byte {e.start} of the line is {raw[e.start]:#04x})"
+        ) from None
+
+
+def check_timeline(
+    frames: Sequence[TrackerFrame], lines: Sequence[int], path: str | Path
+) -> list[str]:
+    """Check a recording's stamps; returns warnings ``FILE:LINE: what``.
+
+    Raises StreamFormatError for what makes a replay meaningless: a non-finite stamp, or a
+    far-future stamp (more than ``FAR_FUTURE_S`` ahead of its predecessor while the next frame
+    goes back before it). Stamps going back, and forward gaps over ``LONG_GAP_S``, are replayed
+    as recorded (the safety monitor holds the robot through them) and reported.
+    """
+    t = np.array([f.timestamp for f in frames], dtype=np.float64)
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        i = int(bad[0])
+        raise StreamFormatError(
+            f"{path}:{lines[i]}: timestamp 't' is {t[i]}; a frame needs a finite time"
+        )
+    for i in range(1, len(t) - 1):
+        if t[i] - t[i - 1] > FAR_FUTURE_S and t[i + 1] < t[i]:
+            raise StreamFormatError(
+                f"{path}:{lines[i]}: timestamp {t[i]:.3f} is {t[i] - t[i - 1]:.1f} s after the "
+                f"previous frame's and the next frame goes back to {t[i + 1]:.3f}: a far-future "
+                "stamp (replayed, it would hold every later frame behind it)"
+            )
+    warnings = []
+    back = [i for i in range(1, len(t)) if t[i] < np.max(t[:i])]
+    if back:
+        i = back[0]
+        warnings.append(
+            f"{path}:{lines[i]}: timestamp goes back {np.max(t[:i]) - t[i]:.3f} s "
+            f"({len(back)} frame(s) out of order in all); replayed as recorded"
+        )
+    gaps = np.flatnonzero(np.diff(t) > LONG_GAP_S)
+    for g in gaps[:3]:
+        warnings.append(
+            f"{path}:{lines[g + 1]}: {t[g + 1] - t[g]:.1f} s without frames before this one"
+        )
+    return warnings
+
+
 def load_recording(path: str | Path) -> TrackerRecording:
-    """Read a recording written by :func:`save_recording`; errors name file and line."""
+    """Read a recording written by :func:`save_recording`.
+
+    Every problem is a :class:`StreamFormatError` ``FILE:LINE: what`` (a missing file is a
+    FileNotFoundError); usable oddities go to the result's ``warnings`` and the log.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"tracker recording {str(path)!r} does not exist")
     frames: list[TrackerFrame] = []
-    with _open(path, "r") as f:
-        first = f.readline()
-        try:
-            header = json.loads(first)
-        except ValueError:
-            raise StreamFormatError(f"{path}:1: header is not JSON") from None
-        if not isinstance(header, dict) or header.get("format") != FILE_FORMAT:
-            raise StreamFormatError(f"{path}:1: not a {FILE_FORMAT} file (header {first[:80]!r})")
-        if header.get("version") != FILE_VERSION:
-            raise StreamFormatError(
-                f"{path}:1: version {header.get('version')!r}, this reader knows {FILE_VERSION}"
-            )
-        for lineno, line in enumerate(f, start=2):
-            if not line.strip():
-                continue
+    lines: list[int] = []
+    header = None
+    for lineno, raw in _raw_lines(path):
+        text = _text(path, lineno, raw)
+        if header is None:
             try:
-                msg = json.loads(line)
-            except ValueError as e:
-                raise StreamFormatError(f"{path}:{lineno}: not JSON ({e})") from None
-            frames.append(message_to_frame(msg, f"{path}:{lineno}"))
-    return TrackerRecording(frames, dict(header.get("meta", {})))
+                header = json.loads(text)
+            except ValueError:
+                raise StreamFormatError(f"{path}:1: header is not JSON") from None
+            if not isinstance(header, dict) or header.get("format") != FILE_FORMAT:
+                raise StreamFormatError(
+                    f"{path}:1: not a {FILE_FORMAT} file (header {text[:80]!r})"
+                )
+            if header.get("version") != FILE_VERSION:
+                raise StreamFormatError(
+                    f"{path}:1: version {header.get('version')!r}, this reader knows {FILE_VERSION}"
+                )
+            continue
+        if not text.strip():
+            continue
+        try:
+            msg = json.loads(text)
+        except ValueError as e:
+            raise StreamFormatError(f"{path}:{lineno}: not JSON ({e})") from None
+        frames.append(message_to_frame(msg, f"{path}:{lineno}"))
+        lines.append(lineno)
+    if header is None:
+        raise StreamFormatError(f"{path}:1: empty file (no header)")
+    if not frames:
+        raise StreamFormatError(f"{path}:2: no frames after the header")
+    warnings = check_timeline(frames, lines, path)
+    for w in warnings:
+        log.warning("%s", w)
+    meta = header.get("meta", {})
+    return TrackerRecording(frames, dict(meta) if isinstance(meta, dict) else {}, warnings)
 
 
 class TrackerSource(Protocol):
@@ -364,9 +466,13 @@ class RecordedSource:
         self._next = 0
         # Arrival time of each frame: a frame arrives when the newest stamp so far reaches it,
         # so an out-of-order (older) stamp arrives right after its predecessor.
+        # Non-finite stamps (a recording built in memory; files refuse them) arrive with their
+        # predecessor, so the timeline stays finite and every replay ends.
         stamps = np.array([f.timestamp for f in recording.frames], dtype=np.float64)
-        with np.errstate(invalid="ignore"):
-            self._arrival = np.fmax.accumulate(stamps) if len(stamps) else stamps
+        stamps = np.where(np.isfinite(stamps), stamps, -np.inf)
+        arrival = np.maximum.accumulate(stamps) if len(stamps) else stamps
+        first = arrival[np.isfinite(arrival)][:1]
+        self._arrival = np.where(np.isfinite(arrival), arrival, first[0] if first.size else 0.0)
 
     @property
     def start_time(self) -> float:
@@ -403,18 +509,20 @@ class RecordedSource:
 
     def ticks(self, rate_hz: float) -> Iterator[tuple[float, list[TrackerFrame]]]:
         """(tick time on the recording's clock, frames arrived since the previous tick)."""
+        if not rate_hz > 0:
+            raise ValueError(f"tick rate must be > 0, got {rate_hz}")
         self.rewind()
         period = 1.0 / rate_hz
         wall0 = self._clock()
-        k = 0
-        while True:
+        # The timeline is finite, so this bound is too: the replay always ends.
+        max_ticks = int(math.floor((self.end_time - self.start_time) / period)) + 3
+        for k in range(max_ticks):
             t = self.start_time + k * period
             if t > self.end_time + period:
                 return
             if self.realtime:
                 self._wait_until(wall0, k * period)
             yield t, self.poll(t)
-            k += 1
 
     def _wait_until(self, wall0: float, elapsed: float) -> None:
         delay = wall0 + elapsed / self.speed - self._clock()
