@@ -23,6 +23,13 @@ stages) travel as extra ``panovla/*`` columns of the episodes table (keys of epi
 v2.1), and our exact float64 timestamps as a ``panovla.timestamp`` feature, because LeRobot's
 ``timestamp`` must be frame_index / fps to address video frames. Extras (e.g. pano depth) are not
 exported.
+
+Most LeRobot datasets have no 360° camera. Their import (``LeRobotMapping.pano`` None, or the
+default key absent from the dataset) gives episodes with ``has_pano=False``: a black placeholder
+panorama of ``pano_height`` rows that the model sees masked out; only methods without a panorama
+input (``pi05``) train on them (``data_pipeline.loader.require_panorama`` refuses the others).
+The export's ``stats.json`` covers what LeRobot's writer covers: state, action, each camera
+(per channel, in [0, 1], shape [3, 1, 1]) and the index columns.
 """
 
 from __future__ import annotations
@@ -59,6 +66,9 @@ _DEFAULT_FEATURES = {
 }
 
 
+DEFAULT_PANO_KEY = "observation.images.pano"
+
+
 class LeRobotFormatError(ValueError):
     """A LeRobot dataset lacks something the import needs; names the file and key."""
 
@@ -72,7 +82,9 @@ class LeRobotMapping:
     """Which LeRobot feature keys become our cameras, panorama, state and action."""
 
     cameras: dict[str, str] = dataclasses.field(default_factory=_default_cameras)  # ours -> key
-    pano: str = "observation.images.pano"  # ERP panorama feature ([H, 2H, 3])
+    # ERP panorama feature ([H, 2H, 3]); None (or the default key absent): no panorama
+    pano: str | None = DEFAULT_PANO_KEY
+    pano_height: int = 16  # rows of the masked placeholder panorama when there is none
     state: str = "observation.state"  # 17-D, or wider with state_indices
     action: str = "action"  # 17-D absolute actions, or wider with action_indices
     state_indices: tuple[int, ...] | None = None  # pick/reorder 17 dims of a wider state
@@ -89,6 +101,8 @@ class LeRobotMapping:
             )
         if not self.cameras:
             raise ValueError("LeRobotMapping.cameras: map at least one local camera")
+        if self.pano_height < 1:
+            raise ValueError(f"LeRobotMapping.pano_height must be >= 1, got {self.pano_height}")
         for name, idx in (
             ("state_indices", self.state_indices),
             ("action_indices", self.action_indices),
@@ -237,7 +251,13 @@ class _LeRobotReader:
                 f"resample before importing"
             )
         features = self.info["features"]
-        keys = {**{f"camera {c!r}": k for c, k in mapping.cameras.items()}, "pano": mapping.pano}
+        # The common case: no 360° camera. Only an explicitly named panorama key must exist.
+        self.pano_key = mapping.pano
+        if self.pano_key == DEFAULT_PANO_KEY and self.pano_key not in features:
+            self.pano_key = None
+        keys = {f"camera {c!r}": k for c, k in mapping.cameras.items()}
+        if self.pano_key is not None:
+            keys["pano"] = self.pano_key
         keys.update({"state": mapping.state, "action": mapping.action})
         for what, key in keys.items():
             if key not in features:
@@ -257,7 +277,7 @@ class _LeRobotReader:
                 raise LeRobotFormatError(
                     f"{info_path}: {what}_indices reach past {key!r} ({width}-D)"
                 )
-        for key in [*mapping.cameras.values(), mapping.pano]:
+        for key in [*mapping.cameras.values(), *([self.pano_key] if self.pano_key else [])]:
             if features[key]["dtype"] not in ("video", "image"):
                 raise LeRobotFormatError(f"{info_path}: feature {key!r} is not an image or video")
         self.features = features
@@ -315,7 +335,11 @@ class _LeRobotReader:
         images = {
             cam: self._frames(key, ep, row, table, lerobot_ts) for cam, key in m.cameras.items()
         }
-        pano = self._frames(m.pano, ep, row, table, lerobot_ts)
+        if self.pano_key is not None:
+            pano = self._frames(self.pano_key, ep, row, table, lerobot_ts)
+        else:
+            p = m.pano_height
+            pano = np.zeros((n, p, 2 * p, 3), np.uint8)
         task_index = int(table.column("task_index")[0].as_py())
         if task_index not in self._tasks:
             raise LeRobotFormatError(
@@ -334,6 +358,7 @@ class _LeRobotReader:
             spatial_setting=row.get("panovla/spatial_setting") or m.spatial_setting,
             stages=stages,
             stage_frames=tuple(int(f) for f in (row.get("panovla/stage_frames") or ())),
+            has_pano=self.pano_key is not None,
         )
 
     def _episode_table(self, ep: int, row: dict) -> tuple[Path, pa.Table]:
@@ -451,7 +476,8 @@ def export_lerobot(
     if dst.exists() and any(dst.iterdir()):
         raise FileExistsError(f"{dst} exists and is not empty")
     fps = embodiment.CONTROL_HZ
-    cams = [*ds.cameras, embodiment.PANO_CAMERA]
+    # A masked placeholder panorama is not exported: LeRobot has no notion of a masked video.
+    cams = [*ds.cameras, *([embodiment.PANO_CAMERA] if ds.has_pano else [])]
     shapes = {c: ds.features["images"][c]["shape"] for c in ds.cameras}
     shapes[embodiment.PANO_CAMERA] = ds.features["pano"]["shape"]
     features = _export_features(cams, shapes, fps, pix_fmt)
@@ -461,7 +487,8 @@ def export_lerobot(
     file_number, frames_in_file, global_index = 0, 0, 0
     writers: dict[str, _VideoWriter] = {}
     rows = _empty_rows()
-    all_state, all_action = [], []
+    total_stats: dict[str, _RunningStats] = {}
+    episode_stats: list[dict] = []
 
     def flush(data_path: Path):
         nonlocal rows
@@ -527,8 +554,13 @@ def export_lerobot(
         rows["episode_index"].extend([e] * n)
         rows["index"].extend(range(global_index, global_index + n))
         rows["task_index"].extend([task_index] * n)
-        all_state.append(ep.state)
-        all_action.append(ep.action)
+        ep_stats = _episode_stats(
+            ep, cams, index=np.arange(global_index, global_index + n), episode=e,
+            task_index=task_index, fps=fps,
+        )  # fmt: skip
+        for key, st in ep_stats.items():
+            total_stats.setdefault(key, _RunningStats(st.shape)).merge(st)
+        episode_stats.append({k: v.to_json() for k, v in ep_stats.items()})
         global_index += n
         frames_in_file += n
         if not v3:
@@ -548,14 +580,9 @@ def export_lerobot(
         _write_jsonl(meta / "tasks.jsonl", [{"task_index": i, "task": t} for t, i in tasks.items()])
         _write_jsonl(
             meta / "episodes_stats.jsonl",
-            [
-                {"episode_index": e, "stats": _vector_stats(all_state[e], all_action[e])}
-                for e in range(ds.num_episodes)
-            ],
+            [{"episode_index": e, "stats": episode_stats[e]} for e in range(ds.num_episodes)],
         )
-    write_json_atomic(
-        meta / "stats.json", _vector_stats(np.concatenate(all_state), np.concatenate(all_action))
-    )
+    write_json_atomic(meta / "stats.json", {k: v.to_json() for k, v in total_stats.items()})
     info = {
         "codebase_version": codebase_version,
         "robot_type": robot_type,
@@ -617,17 +644,70 @@ def _export_features(cams, shapes, fps, pix_fmt) -> dict:
     return features
 
 
-def _vector_stats(state: np.ndarray, action: np.ndarray) -> dict:
-    out = {}
-    for key, x in (("observation.state", state), ("action", action)):
-        x = x.astype(np.float64)
-        out[key] = {
-            "mean": x.mean(0).tolist(),
-            "std": x.std(0).tolist(),
-            "min": x.min(0).tolist(),
-            "max": x.max(0).tolist(),
-            "count": [len(x)],
+class _RunningStats:
+    """mean/std/min/max/count of rows [m, d] accumulated in float64, reported at ``shape``
+    (LeRobot's: [d] for vectors, [3, 1, 1] for images, [1] for scalars); count is frames."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.shape = tuple(shape)
+        d = int(np.prod(shape))
+        self.sum, self.sumsq = np.zeros(d), np.zeros(d)
+        self.min, self.max = np.full(d, np.inf), np.full(d, -np.inf)
+        self.rows = 0
+        self.frames = 0
+
+    def add(self, rows: np.ndarray, frames: int) -> _RunningStats:
+        x = np.asarray(rows, np.float64).reshape(len(rows), -1)
+        self.sum += x.sum(0)
+        self.sumsq += (x * x).sum(0)
+        self.min, self.max = np.minimum(self.min, x.min(0)), np.maximum(self.max, x.max(0))
+        self.rows += len(x)
+        self.frames += frames
+        return self
+
+    def merge(self, other: _RunningStats) -> None:
+        self.sum += other.sum
+        self.sumsq += other.sumsq
+        self.min, self.max = np.minimum(self.min, other.min), np.maximum(self.max, other.max)
+        self.rows += other.rows
+        self.frames += other.frames
+
+    def to_json(self) -> dict:
+        mean = self.sum / self.rows
+        std = np.sqrt(np.maximum(self.sumsq / self.rows - mean * mean, 0.0))
+        return {
+            "mean": mean.reshape(self.shape).tolist(),
+            "std": std.reshape(self.shape).tolist(),
+            "min": self.min.reshape(self.shape).tolist(),
+            "max": self.max.reshape(self.shape).tolist(),
+            "count": [self.frames],
         }
+
+
+# Pixels sampled per image axis for image statistics (LeRobot also subsamples).
+_IMAGE_STATS_STRIDE = 4
+
+
+def _episode_stats(ep: Episode, cams, *, index, episode, task_index, fps) -> dict:
+    """LeRobot's per-feature statistics of one episode: vectors, cameras, index columns."""
+    n = ep.num_frames
+    out = {
+        "observation.state": _RunningStats((embodiment.STATE_DIM,)).add(ep.state, n),
+        "action": _RunningStats((embodiment.ACTION_DIM,)).add(ep.action, n),
+    }
+    for cam in cams:
+        frames = ep.pano if cam == embodiment.PANO_CAMERA else ep.images[cam]
+        px = frames[:, ::_IMAGE_STATS_STRIDE, ::_IMAGE_STATS_STRIDE].reshape(-1, 3) / 255.0
+        out[video_key(cam)] = _RunningStats((3, 1, 1)).add(px, n)
+    scalars = {
+        "timestamp": np.arange(n) / fps,
+        "frame_index": np.arange(n),
+        "episode_index": np.full(n, episode),
+        "index": index,
+        "task_index": np.full(n, task_index),
+    }
+    for key, values in scalars.items():
+        out[key] = _RunningStats((1,)).add(np.asarray(values)[:, None], n)
     return out
 
 

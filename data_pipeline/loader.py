@@ -54,7 +54,8 @@ TOKENIZER_NAME = "tokenizer.model"  # default SentencePiece model file beside a 
 class FrameSource:
     """grain random-access source: global record index → raw sample with its action chunk.
 
-    Raw sample: "images" {camera: [h, w, 3] uint8}, "pano" [H, W, 3] uint8, "state" [17],
+    Raw sample: "images" {camera: [h, w, 3] uint8}, "pano" [H, W, 3] uint8, "pano_mask" bool
+    (False: the dataset has no panorama), "state" [17],
     "actions" [horizon, 17] absolute (padded past the episode end), "action_mask" [horizon],
     "instruction" str, "index" (global record index), "episode_index", "frame_index".
     """
@@ -84,6 +85,7 @@ class FrameSource:
         return {
             "images": fr["images"],
             "pano": fr["pano"],
+            "pano_mask": self._dataset.has_pano,
             "state": fr["state"],
             "actions": actions,
             "action_mask": valid,
@@ -256,6 +258,20 @@ def make_loader(
     return Loader(it, description)
 
 
+# Methods whose model takes no panorama input; every other method needs one.
+PANO_FREE_METHODS = ("pi05",)
+
+
+def require_panorama(dataset: Dataset, method: str) -> None:
+    """DatasetError when ``method`` needs a panorama that ``dataset`` does not have."""
+    if method not in PANO_FREE_METHODS and not dataset.has_pano:
+        raise DatasetError(
+            f"{dataset.root}: has no 360° panorama (imported without one), and method "
+            f"{method!r} needs it; train {' or '.join(PANO_FREE_METHODS)} on it, or import a "
+            "dataset with a panorama camera (LeRobotMapping.pano)"
+        )
+
+
 def check_dataset_root(path: str | os.PathLike) -> Path:
     """The dataset root a training config names, or :class:`DatasetError` saying what is wrong
     (unset, missing, a file, no manifest, no frames) and what to pass instead."""
@@ -296,6 +312,9 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
     """
     data, model = cfg.data, cfg.model
     root = check_dataset_root(data.dataset)
+    method = getattr(model, "method", None)
+    if method is not None:
+        require_panorama(Dataset(root), method)
     stats_path = Path(data.norm_stats) if data.norm_stats else root / NORM_STATS_NAME
     try:
         norm_stats = load_norm_stats(stats_path)

@@ -71,7 +71,12 @@ def features_of(ep: Episode, image_format: str) -> dict:
             for cam in embodiment.LOCAL_CAMERAS
             if cam in ep.images
         },
-        "pano": {"shape": list(ep.pano.shape[1:]), "dtype": "uint8", "encoding": image_format},
+        "pano": {
+            "shape": list(ep.pano.shape[1:]),
+            "dtype": "uint8",
+            "encoding": image_format,
+            "present": bool(ep.has_pano),  # False: a masked placeholder (no 360° camera)
+        },
         "state": {
             "shape": [embodiment.STATE_DIM],
             "dtype": "float32",
@@ -106,6 +111,12 @@ def check_features(ep: Episode, features: dict, image_format: str, episode_index
                 f"{where}, field 'images[{cam!r}]': frame shape {mine['images'][cam]['shape']} "
                 f"differs from the dataset's {spec['shape']}"
             )
+    if mine["pano"]["present"] != features["pano"].get("present", True):
+        have = "has a panorama" if mine["pano"]["present"] else "has no panorama"
+        raise EpisodeError(
+            f"{where}, field 'has_pano': the episode {have}, the dataset's episodes "
+            f"{'do' if features['pano'].get('present', True) else 'do not'}"
+        )
     if mine["pano"]["shape"] != features["pano"]["shape"]:
         raise EpisodeError(
             f"{where}, field 'pano': frame shape {mine['pano']['shape']} differs from the "

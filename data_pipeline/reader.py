@@ -63,6 +63,11 @@ class Dataset:
         return self.manifest["features"]
 
     @property
+    def has_pano(self) -> bool:
+        """Whether the episodes carry a real panorama (False: a masked placeholder)."""
+        return bool(self.features["pano"].get("present", True))
+
+    @property
     def cameras(self) -> tuple[str, ...]:
         """Local cameras this dataset holds (a subset of embodiment.LOCAL_CAMERAS)."""
         return tuple(self.features["images"])
@@ -156,6 +161,7 @@ class Dataset:
             extras={
                 k: np.stack([fr["extras"][k] for fr in frames]) for k in self.features["extras"]
             },
+            has_pano=self.has_pano,
         )
 
     def lowdim(self) -> dict[str, np.ndarray]:

@@ -45,6 +45,10 @@ class Episode:
     stages: tuple[str, ...] = ()  # stage names in order
     stage_frames: tuple[int, ...] = ()  # per stage, first frame at which it was complete; -1 never
     extras: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # name -> [t, ...]
+    # False: no 360° camera recorded this episode (e.g. a LeRobot import); ``pano`` is then a
+    # black placeholder that the model sees masked out, and only methods without a panorama
+    # input (pi05) may train on it.
+    has_pano: bool = True
 
     @property
     def num_frames(self) -> int:
@@ -123,6 +127,8 @@ class Episode:
             if not -1 <= frame < t:
                 fail("stage_frames", f"stage {stage!r}: frame {frame} outside [-1, {t - 1}]")
 
+        if not isinstance(self.has_pano, bool):
+            fail("has_pano", f"must be True or False, got {self.has_pano!r}")
         if not isinstance(self.extras, dict):
             fail("extras", f"must be a dict of name -> [t, ...] array, got {type(self.extras)}")
         for name, arr in self.extras.items():

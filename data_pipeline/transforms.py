@@ -266,7 +266,8 @@ class InputTransform:
     """Raw sample → the model's sample (one element of a batch).
 
     Raw sample keys: "images" {camera: [h, w, 3] uint8} (a subset of the local cameras),
-    "pano" [H, W, 3] uint8, "state" [d] float32, "instruction" str, and for training
+    "pano" [H, W, 3] uint8 (with optional "pano_mask" bool, default True: False masks it out),
+    "state" [d] float32, "instruction" str, and for training
     "actions" [h, d] absolute float32 with "action_mask" [h] bool.
     """
 
@@ -309,16 +310,21 @@ class InputTransform:
                 img = color_jitter(img, rng, self.augment)
             images[cam] = to_model_range(img)
             masks[cam] = np.bool_(True)
-        pano = resize(raw["pano"], *self.pano_size)
-        if self.augment is not None:
-            # The ERP's columns are directions in the robot frame: no crop, rotation or roll.
-            pano = color_jitter(pano, rng, self.augment)
+        pano_mask = bool(raw.get("pano_mask", True))
+        if pano_mask:
+            pano = resize(raw["pano"], *self.pano_size)
+            if self.augment is not None:
+                # The ERP's columns are directions in the robot frame: no crop, rotation or roll.
+                pano = color_jitter(pano, rng, self.augment)
+            pano = to_model_range(pano)
+        else:  # no panorama recorded: masked out, as a missing camera is
+            pano = np.full(self.pano_size + (3,), -1.0, np.float32)
 
         obs = {
             "images": images,
             "image_masks": masks,
-            "pano": to_model_range(pano),
-            "pano_mask": np.bool_(True),
+            "pano": pano,
+            "pano_mask": np.bool_(pano_mask),
             "state": pad_last(state_norm, self.model_action_dim),
         }
         if self.tokenizer is not None:

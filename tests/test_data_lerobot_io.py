@@ -8,7 +8,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from data_pipeline import Dataset, DatasetWriter
+from data_pipeline import Dataset, DatasetWriter, EpisodeError
 from data_pipeline.lerobot_io import (
     LeRobotFormatError,
     LeRobotMapping,
@@ -161,3 +161,79 @@ def test_missing_key_and_bad_layouts_are_clear_errors(ours, tmp_path):
         import_lerobot(out, tmp_path / "c")
     with pytest.raises(LeRobotFormatError, match="is .* a LeRobot dataset"):
         import_lerobot(tmp_path / "nothing", tmp_path / "d")
+
+
+def _without_pano(out):
+    """A LeRobot dataset as most are: no 360° camera feature, no panorama videos."""
+    import shutil
+
+    info = json.loads((out / "meta/info.json").read_text())
+    del info["features"]["observation.images.pano"]
+    (out / "meta/info.json").write_text(json.dumps(info))
+    shutil.rmtree(out / "videos/observation.images.pano")
+    return out
+
+
+def test_import_without_a_panorama_masks_it_and_only_pi05_may_train(ours, tmp_path):
+    from data_pipeline.loader import FrameSource, require_panorama
+    from data_pipeline.manifest import DatasetError
+    from data_pipeline.transforms import InputTransform, NormStats
+
+    root, eps = ours
+    out = _without_pano(export_lerobot(root, tmp_path / "lr", progress=False))
+    import_lerobot(out, tmp_path / "back", progress=False)
+    back = Dataset(tmp_path / "back")
+    assert not back.has_pano and back.num_episodes == 3
+    ep = back.episode(1)
+    assert not ep.has_pano and ep.pano.shape == (13, 16, 32, 3) and not ep.pano.any()
+    np.testing.assert_array_equal(ep.state, eps[1].state)
+    with pytest.raises(DatasetError, match=r"back: has no 360° panorama .* 'panovla' needs it"):
+        require_panorama(back, "panovla")
+    for method in ("pi05_pano", "pi05_stacked_pano", "panovla_siglip"):
+        with pytest.raises(DatasetError, match=method):
+            require_panorama(back, method)
+    require_panorama(back, "pi05")
+    # The model sees the panorama masked out, as a missing camera.
+    raw = FrameSource(back.root, action_horizon=4)[5]
+    assert raw["pano_mask"] is False
+    d = embodiment.STATE_DIM
+    one = NormStats(np.zeros(d), np.ones(d), -np.ones(d), np.ones(d))
+    stats = {"state": one, "actions": one}
+    t = InputTransform(norm_stats=stats, image_size=(16, 16), pano_size=(8, 16),
+                       model_action_dim=32, tokenizer=None, augment=None)  # fmt: skip
+    obs = t(raw)["observation"]
+    assert obs["pano_mask"] == np.False_ and np.all(obs["pano"] == -1.0)
+    # Mixing episodes with and without a panorama in one dataset is refused.
+    with pytest.raises(EpisodeError, match="episode 3, field 'has_pano': the episode has a pano"):
+        with DatasetWriter(tmp_path / "back", append=True) as w:
+            w.add_episode(eps[0])
+    # An explicitly named panorama key that is absent stays an error.
+    with pytest.raises(LeRobotFormatError, match=r"'observation.images.top360' \(mapped to pano\)"):
+        import_lerobot(
+            out, tmp_path / "x", mapping=LeRobotMapping(pano="observation.images.top360")
+        )
+    # And a dataset without a panorama exports without one.
+    again = export_lerobot(tmp_path / "back", tmp_path / "again", progress=False)
+    info = json.loads((again / "meta/info.json").read_text())
+    assert "observation.images.pano" not in info["features"]
+
+
+def test_export_stats_cover_images_and_indices(ours, tmp_path):
+    root, eps = ours
+    out = export_lerobot(root, tmp_path / "lr", progress=False)
+    stats = json.loads((out / "meta/stats.json").read_text())
+    for cam in (*embodiment.LOCAL_CAMERAS, "pano"):
+        st = stats[f"observation.images.{cam}"]
+        assert np.shape(st["mean"]) == (3, 1, 1) and st["count"] == [50]
+        assert 0.0 <= np.min(st["min"]) <= np.max(st["max"]) <= 1.0
+    front = np.concatenate([e.images["front"] for e in eps])[:, ::4, ::4] / 255.0
+    np.testing.assert_allclose(
+        np.ravel(stats["observation.images.front"]["mean"]), front.reshape(-1, 3).mean(0), atol=1e-9
+    )
+    assert stats["index"]["min"] == [0] and stats["index"]["max"] == [49]
+    assert stats["episode_index"]["max"] == [2] and stats["frame_index"]["max"] == [19]
+    assert stats["timestamp"]["max"] == [pytest.approx(19 / 25)]
+    assert stats["task_index"]["count"] == [50]
+    all_state = np.concatenate([e.state for e in eps]).astype(np.float64)
+    np.testing.assert_allclose(stats["observation.state"]["mean"], all_state.mean(0), atol=1e-9)
+    np.testing.assert_allclose(stats["observation.state"]["std"], all_state.std(0), atol=1e-6)
