@@ -4,7 +4,10 @@ The raw observation is one robot frame, in the schema the policy server speaks (
 ``panovla_jax.serving``):
 
   "images"  {camera: uint8 [h, w, 3]}, one image for each of ``embodiment.LOCAL_CAMERAS``, any size
-  "pano"    uint8 [P, 2P, 3], the equirectangular panorama, any P
+  "pano"    uint8 [P, 2P, 3], the equirectangular panorama, any P; or the top camera's raw
+            dual-fisheye pair uint8 [2, S, S, 3] (``panovla_jax.spherical``: equidistant lenses,
+            lens 0 forward, lens 1 backward, FOV ``fisheye_fov``), reprojected by
+            ``spherical.dual_fisheye_to_erp`` to the model's panorama size before the transform
   "state"   float [17], the raw proprioceptive state (``embodiment.STATE``), not normalised
   "prompt"  str, the task instruction
 
@@ -37,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 import time
 import typing
@@ -47,7 +51,7 @@ import jax
 import numpy as np
 from flax import traverse_util
 
-from panovla_jax import embodiment
+from panovla_jax import embodiment, spherical
 from panovla_jax.models.observation import Observation
 from panovla_jax.models.panovla import ModelConfig, PanoVLAModel
 from panovla_jax.models.tokenizer import PromptTooLong
@@ -102,6 +106,33 @@ def _check_image(name: str, img, *, erp: bool) -> np.ndarray:
     return img
 
 
+def _check_fisheye_pair(pano: np.ndarray) -> np.ndarray:
+    if pano.dtype != np.uint8:
+        raise ObservationError(
+            f"'pano' must have dtype uint8, got {pano.dtype} (shape {pano.shape})"
+        )
+    if (
+        pano.shape[0] != 2
+        or pano.shape[1] != pano.shape[2]
+        or pano.shape[3] != 3
+        or not pano.shape[1]
+    ):
+        raise ObservationError(
+            f"'pano' as a dual fisheye must have shape [2, S, S, 3] (two square lens images), "
+            f"got {pano.shape}"
+        )
+    if pano.shape[1] > MAX_IMAGE_SIDE:
+        raise ObservationError(
+            f"'pano' lenses are {pano.shape[1]} px, larger than {MAX_IMAGE_SIDE} px"
+        )
+    return pano
+
+
+def is_fisheye_pair(pano: np.ndarray) -> bool:
+    """Whether a checked ``pano`` is a dual-fisheye pair [2, S, S, 3] (else an ERP)."""
+    return pano.ndim == 4
+
+
 def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS) -> dict:
     """Check a raw observation; returns a normalised copy (state as float32 [17]).
 
@@ -143,7 +174,11 @@ def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS)
             f"(cameras: {', '.join(cameras)})"
         )
     checked_images = {c: _check_image(f"images[{c!r}]", images[c], erp=False) for c in cameras}
-    pano = _check_image("'pano'", obs["pano"], erp=True)
+    pano = obs["pano"]
+    if isinstance(pano, np.ndarray) and pano.ndim == 4:
+        pano = _check_fisheye_pair(pano)
+    else:
+        pano = _check_image("'pano'", pano, erp=True)
 
     state = obs["state"]
     if isinstance(state, list | tuple):
@@ -261,6 +296,7 @@ class Policy:
         num_steps: int = 10,
         seed: int = 0,
         metadata: Mapping | None = None,
+        fisheye_fov: float = spherical.DEFAULT_FISHEYE_FOV,
     ):
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
@@ -268,6 +304,13 @@ class Policy:
         self.config = model.config
         self.num_steps = int(num_steps)
         self.seed = int(seed)
+        self.fisheye_fov = float(fisheye_fov)  # radians, of each lens of a dual-fisheye 'pano'
+        if not math.pi + spherical.DEFAULT_BLEND_WIDTH <= self.fisheye_fov < 2 * math.pi:
+            # The lenses must overlap by the reprojection's seam band (spherical.py).
+            raise ValueError(
+                f"fisheye_fov must be in [{math.degrees(math.pi + spherical.DEFAULT_BLEND_WIDTH)}"
+                f", 360) degrees, got {math.degrees(self.fisheye_fov)}"
+            )
         self._params = jax.device_put(params)
         self._input_transform = input_transform
         self._output_transform = output_transform
@@ -291,6 +334,9 @@ class Policy:
             "observation_keys": list(OBSERVATION_KEYS),
             "action_limits": action_limits(),
             "max_prompt_bytes": MAX_PROMPT_BYTES,
+            # 'pano' may be an ERP [P, 2P, 3] or a dual-fisheye pair [2, S, S, 3]
+            "pano_inputs": ["erp", "dual_fisheye"],
+            "fisheye_fov_deg": math.degrees(self.fisheye_fov),
             "max_prompt_tokens": cfg.max_token_len,  # with the state; the strict tokenizer's
         }
         if metadata:
@@ -358,6 +404,7 @@ class Policy:
                 if len(observations) == 1:
                     raise
                 raise ObservationError(f"observation {i}: {e}") from None
+        checked = [self._as_erp(obs) for obs in checked]
         samples = []
         for i, obs in enumerate(checked):
             try:
@@ -369,6 +416,15 @@ class Policy:
         batch = jax.tree.map(lambda *xs: np.stack(xs), *samples)
         states = np.stack([obs["state"] for obs in checked])  # [b, 17]
         return Observation.from_dict(batch), states
+
+    def _as_erp(self, obs: dict) -> dict:
+        """A checked observation with a dual-fisheye 'pano' reprojected to an ERP at the model's
+        panorama size (the transform's resize is then the identity)."""
+        if not is_fisheye_pair(obs["pano"]):
+            return obs
+        h, w = self.config.pano_size
+        erp = spherical.dual_fisheye_to_erp(obs["pano"], h, w, fov=self.fisheye_fov)
+        return {**obs, "pano": np.clip(np.rint(erp), 0, 255).astype(np.uint8)}
 
     def sample(self, observation: Observation) -> jax.Array:
         """The model's chunk [b, H, A] (normalised, padded) from the KV-cached sampler.

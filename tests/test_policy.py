@@ -259,3 +259,25 @@ def test_served_actions_are_clamped_into_the_limits_and_counted(transforms):
     assert limits["lower"][embodiment.ACTION.index("base_vy")] == -1.5
     assert limits["upper"][embodiment.ACTION.index("left_gripper_cmd")] == 1.0
     assert "clip_action" in limits["clamp"] and "{0, 1}" in limits["clamp"]
+
+
+def test_a_dual_fisheye_pano_is_reprojected_to_the_models_erp(policy):
+    from panovla_jax import spherical
+
+    rng = np.random.default_rng(7)
+    obs = support.raw_observation(0)
+    pair = rng.integers(0, 256, (2, 24, 24, 3), dtype=np.uint8)
+    h, w = support.MODEL.pano_size
+    erp = np.clip(np.rint(spherical.dual_fisheye_to_erp(pair, h, w)), 0, 255).astype(np.uint8)
+    from_pair = policy.infer({**obs, "pano": pair})["actions"]
+    from_erp = policy.infer({**obs, "pano": erp})["actions"]
+    np.testing.assert_array_equal(from_pair, from_erp)
+    assert policy.metadata["pano_inputs"] == ["erp", "dual_fisheye"]
+    assert policy.metadata["fisheye_fov_deg"] == pytest.approx(200.0)
+    for bad, message in (
+        (np.zeros((2, 24, 20, 3), np.uint8), r"dual fisheye must have shape \[2, S, S, 3\]"),
+        (np.zeros((3, 24, 24, 3), np.uint8), r"\(3, 24, 24, 3\)"),
+        (pair.astype(np.float32), "dtype uint8"),
+    ):
+        with pytest.raises(ObservationError, match=message):
+            policy.infer({**obs, "pano": bad})

@@ -340,3 +340,16 @@ def test_no_client_stalls_the_others_with_a_huge_message_or_prompt(policy, obser
           f"(max {loaded.max():.1f} ms)")  # fmt: skip
     assert loaded.max() < 500.0
     assert p99 <= 2.0 * idle, (idle, p99)
+
+
+def test_a_dual_fisheye_observation_is_served_like_its_erp(server, policy):
+    from panovla_jax.serving.robot_adapter import dry_run_adapter
+
+    obs = dry_run_adapter((28, 28), 24, fisheye=True).read_observation()
+    obs["pano"] = np.random.default_rng(3).integers(0, 256, obs["pano"].shape, dtype=np.uint8)
+    obs["prompt"] = "move the pen into the cup"
+    assert obs["pano"].shape == (2, 24, 24, 3)
+    with PolicyClient(server.address) as client:
+        assert client.metadata["pano_inputs"] == ["erp", "dual_fisheye"]
+        reply = client.infer(obs)
+    np.testing.assert_allclose(reply["actions"], policy.infer(obs)["actions"], rtol=1e-6, atol=1e-6)

@@ -16,7 +16,9 @@ drivers plug in there:
 - :class:`ArmDriver`     the two PIPER arms: ``send_joint_targets(arm, q[6])`` (rad) and
                          ``send_gripper(arm, closed)``;
 - :class:`CameraSource`  ``read()`` → {camera: uint8 [h, w, 3]} of the local cameras, plus
-                         the ERP panorama under ``embodiment.PANO_CAMERA``;
+                         under ``embodiment.PANO_CAMERA`` either the ERP panorama
+                         [P, 2P, 3] or the top camera's raw dual-fisheye pair [2, S, S, 3]
+                         (the policy reprojects it: ``panovla_jax.policy``);
 - :class:`StateSource`   ``read()`` → float32 [17] (``embodiment.STATE``).
 
 Actions are clipped into the robot's limits (``embodiment.clip_action``) before any driver sees
@@ -39,7 +41,8 @@ log = logging.getLogger(__name__)
 
 class RobotAdapter(typing.Protocol):
     def read_observation(self) -> dict:
-        """{"images": {camera: uint8 [h, w, 3]}, "pano": uint8 [P, 2P, 3], "state": f32 [17]}."""
+        """{"images": {camera: uint8 [h, w, 3]}, "pano": uint8 [P, 2P, 3] (or a dual-fisheye
+        pair [2, S, S, 3]), "state": f32 [17]}."""
         ...
 
     def apply(self, action: np.ndarray) -> None:
@@ -164,9 +167,10 @@ class DryRunRobot:
     the commands (joints move toward their targets at the velocity limit, grippers take their
     command, the base pose integrates its velocity), so the policy sees a consistent robot."""
 
-    def __init__(self, image_size: tuple[int, int], pano_height: int):
+    def __init__(self, image_size: tuple[int, int], pano_height: int, *, fisheye: bool = False):
         self.image_size = tuple(image_size)
         self.pano_height = int(pano_height)
+        self.fisheye = fisheye  # send the panorama as a dual-fisheye pair [2, P, P, 3]
         self.state_vec = np.zeros(embodiment.STATE_DIM, np.float32)
         self.state_vec[embodiment.STATE.arm] = embodiment.ARM_HOME
 
@@ -175,7 +179,8 @@ class DryRunRobot:
         h, w = self.image_size
         frames = {c: np.zeros((h, w, 3), np.uint8) for c in embodiment.LOCAL_CAMERAS}
         p = self.pano_height
-        frames[embodiment.PANO_CAMERA] = np.zeros((p, 2 * p, 3), np.uint8)
+        shape = (2, p, p, 3) if self.fisheye else (p, 2 * p, 3)
+        frames[embodiment.PANO_CAMERA] = np.zeros(shape, np.uint8)
         return frames
 
     def read_state(self) -> np.ndarray:
@@ -208,8 +213,10 @@ class _DryRunState:
 class DryRunAdapter(HardwareAdapter):
     """:class:`HardwareAdapter` with logging drivers and a :class:`DryRunRobot` for sensors."""
 
-    def __init__(self, image_size: tuple[int, int], pano_height: int, logger=log):
-        self.robot = DryRunRobot(image_size, pano_height)
+    def __init__(
+        self, image_size: tuple[int, int], pano_height: int, logger=log, *, fisheye: bool = False
+    ):
+        self.robot = DryRunRobot(image_size, pano_height, fisheye=fisheye)
         super().__init__(
             base=LoggingBaseDriver(logger),
             arms=LoggingArmDriver(logger),
@@ -227,7 +234,12 @@ class DryRunAdapter(HardwareAdapter):
 
 
 def dry_run_adapter(
-    image_size: tuple[int, int], pano_height: int, logger: logging.Logger = log
+    image_size: tuple[int, int],
+    pano_height: int,
+    logger: logging.Logger = log,
+    *,
+    fisheye: bool = False,
 ) -> DryRunAdapter:
-    """The dry-run robot: logs base and arm commands where the real drivers would send them."""
-    return DryRunAdapter(image_size, pano_height, logger)
+    """The dry-run robot: logs base and arm commands where the real drivers would send them.
+    ``fisheye``: its top camera sends the dual-fisheye pair instead of an ERP."""
+    return DryRunAdapter(image_size, pano_height, logger, fisheye=fisheye)
