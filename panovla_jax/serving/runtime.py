@@ -11,11 +11,11 @@ unused actions (``H - steps_per_chunk``, what the policy planned past the execut
 closed, e.g. a killed process), hangs (no reply by the deadline, e.g. a stopped process) or
 answers with an error -- the loop at once commands zero base velocity and holds the arms
 (``adapter.stop()``, ``adapter.hold()``), logs one line saying why, and retries on a new
-connection with exponential backoff. While held the robot has nothing standing, so those
-requests wait ``held_timeout_s``. It resumes only on a fresh chunk from a successful reply,
-never on what was left of the old one. When no chunk has come for ``give_up_s`` the episode
-ends as a fault. Whatever ends the loop (normal end, fault, an exception, Ctrl-C), the robot is
-stopped and held last.
+connection with exponential backoff. While held, and before the first chunk, the robot has
+nothing standing, so those requests wait ``held_timeout_s``. It resumes only on a fresh chunk
+from a successful reply, never on what was left of the old one. When no chunk has come for
+``give_up_s`` the episode ends as a fault. Whatever ends the loop (normal end, fault, an
+exception, Ctrl-C), the robot is stopped and held last.
 
 The returned :class:`Outcome` tells a fault from a normal end (:attr:`Outcome.exit_code`).
 """
@@ -232,9 +232,12 @@ def run_episode(
         while out.steps < config.max_steps:
             tick = clock()
             if chunk is None:
-                held = fault_since is not None
+                # Nothing stands before the first chunk or while held: no need to hurry then.
+                at_rest = fault_since is not None or out.chunks == 0
                 timeout = (
-                    config.held_timeout_s if held or horizon is None else config.deadline_s(horizon)
+                    config.held_timeout_s
+                    if at_rest or horizon is None
+                    else config.deadline_s(horizon)
                 )
                 t0 = time.perf_counter()
                 try:
