@@ -242,26 +242,35 @@ class PromptTokenizerFn:
     loads the SentencePiece model in each process on first use.
     """
 
-    def __init__(self, model_path: str | os.PathLike, max_len: int):
+    def __init__(self, model_path: str | os.PathLike, max_len: int, strict: bool = False):
         from panovla_jax.models.tokenizer import PromptTokenizer
 
-        self.model_path, self.max_len = Path(model_path), int(max_len)
-        self._tok = PromptTokenizer(self.model_path, self.max_len)  # fails early on a bad path
+        self.model_path, self.max_len, self.strict = Path(model_path), int(max_len), strict
+        # fails early on a bad path
+        self._tok = PromptTokenizer(self.model_path, self.max_len, strict=strict)
 
     def __call__(self, instruction: str, state_norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._tok is None:
             from panovla_jax.models.tokenizer import PromptTokenizer
 
-            self._tok = PromptTokenizer(self.model_path, self.max_len)
+            self._tok = PromptTokenizer(self.model_path, self.max_len, strict=self.strict)
         return self._tok.tokenize(instruction, state_norm)
 
     def __getstate__(self):
-        return {"model_path": self.model_path, "max_len": self.max_len, "_tok": None}
+        return {
+            "model_path": self.model_path,
+            "max_len": self.max_len,
+            "strict": self.strict,
+            "_tok": None,
+        }
 
 
-def load_prompt_tokenizer(model_path: str | os.PathLike, max_len: int) -> Tokenizer:
-    """The model's tokenizer (``panovla_jax.models.tokenizer.PromptTokenizer``) as a callable."""
-    return PromptTokenizerFn(model_path, max_len)
+def load_prompt_tokenizer(
+    model_path: str | os.PathLike, max_len: int, *, strict: bool = False
+) -> Tokenizer:
+    """The model's tokenizer (``panovla_jax.models.tokenizer.PromptTokenizer``) as a callable;
+    ``strict`` (serving) refuses prompts over ``max_len`` tokens instead of truncating."""
+    return PromptTokenizerFn(model_path, max_len, strict)
 
 
 # -- the model-facing transforms -------------------------------------------------------------
@@ -272,7 +281,8 @@ class InputTransform:
     """Raw sample → the model's sample (one element of a batch).
 
     Raw sample keys: "images" {camera: [h, w, 3] uint8} (a subset of the local cameras),
-    "pano" [H, W, 3] uint8, "state" [d] float32, "instruction" str, and for training
+    "pano" [H, W, 3] uint8 (with optional "pano_mask" bool, default True: False masks it out),
+    "state" [d] float32, "instruction" str, and for training
     "actions" [h, d] absolute float32 with "action_mask" [h] bool. An optional "privileged"
     [p] float32 (metres, sim only) fills the state's padding dims d .. d+p-1 as it is: only a
     model with ``state_token`` reads them (the prompt carries the d real dims).
@@ -317,10 +327,15 @@ class InputTransform:
                 img = color_jitter(img, rng, self.augment)
             images[cam] = to_model_range(img)
             masks[cam] = np.bool_(True)
-        pano = resize(raw["pano"], *self.pano_size)
-        if self.augment is not None:
-            # The ERP's columns are directions in the robot frame: no crop, rotation or roll.
-            pano = color_jitter(pano, rng, self.augment)
+        pano_mask = bool(raw.get("pano_mask", True))
+        if pano_mask:
+            pano = resize(raw["pano"], *self.pano_size)
+            if self.augment is not None:
+                # The ERP's columns are directions in the robot frame: no crop, rotation or roll.
+                pano = color_jitter(pano, rng, self.augment)
+            pano = to_model_range(pano)
+        else:  # no panorama recorded: masked out, as a missing camera is
+            pano = np.full(self.pano_size + (3,), -1.0, np.float32)
 
         state_in = state_norm
         if raw.get("privileged") is not None:
@@ -334,8 +349,8 @@ class InputTransform:
         obs = {
             "images": images,
             "image_masks": masks,
-            "pano": to_model_range(pano),
-            "pano_mask": np.bool_(True),
+            "pano": pano,
+            "pano_mask": np.bool_(pano_mask),
             "state": pad_last(state_in, self.model_action_dim),
         }
         if self.tokenizer is not None:

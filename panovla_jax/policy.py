@@ -4,15 +4,21 @@ The raw observation is one robot frame, in the schema the policy server speaks (
 ``panovla_jax.serving``):
 
   "images"  {camera: uint8 [h, w, 3]}, one image for each of ``embodiment.LOCAL_CAMERAS``, any size
-  "pano"    uint8 [P, 2P, 3], the equirectangular panorama, any P
+  "pano"    uint8 [P, 2P, 3], the equirectangular panorama, any P; or the top camera's raw
+            dual-fisheye pair uint8 [2, S, S, 3] (``panovla_jax.spherical``: equidistant lenses,
+            lens 0 forward, lens 1 backward, FOV ``fisheye_fov``), reprojected by
+            ``spherical.dual_fisheye_to_erp`` to the model's panorama size before the transform
   "state"   float [17], the raw proprioceptive state (``embodiment.STATE``), not normalised
   "prompt"  str, the task instruction
 
 :meth:`Policy.infer` checks it (errors name the key, shape, dtype or NaN at fault, before
 anything runs), applies the injected input transform, samples an action chunk with the KV-cached
 flow sampler (one jitted function, compiled once per batch size), applies the injected output
-transform and returns ``{"actions": float32 [H, 17] absolute (embodiment.ACTION),
-"policy_timing": {stage: milliseconds}}``.
+transform, clamps the chunk into the robot's limits with the embodiment's one clip
+(``embodiment.clip_action``: joint targets inside the joint ranges, grippers rounded to {0, 1},
+base velocity inside the base's limits; the limits are in the metadata) and returns
+``{"actions": float32 [H, 17] absolute (embodiment.ACTION), "policy_timing": {stage:
+milliseconds}, "clamped_values": int}`` (how many action values the clamp changed).
 
 The transforms are injected because ``panovla_jax`` never imports ``data_pipeline``
 (``experiments/serve.py`` wires in ``data_pipeline.transforms``):
@@ -34,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 import time
 import typing
@@ -44,9 +51,10 @@ import jax
 import numpy as np
 from flax import traverse_util
 
-from panovla_jax import embodiment
+from panovla_jax import embodiment, spherical
 from panovla_jax.models.observation import Observation
 from panovla_jax.models.panovla import ModelConfig, PanoVLAModel
+from panovla_jax.models.tokenizer import PromptTooLong
 
 # raw observation -> one model sample (the Observation fields, no batch axis)
 InputTransform = Callable[[dict], Mapping]
@@ -59,6 +67,9 @@ OBSERVATION_KEYS = ("images", "pano", "state", "prompt")
 OPTIONAL_OBSERVATION_KEYS = ("privileged",)
 # Larger images are refused: nothing a robot camera sends, and a guard against memory blow-ups.
 MAX_IMAGE_SIDE = 8192
+# Longer prompts are refused before tokenising (SentencePiece time grows with the text); an
+# instruction is a sentence. The token cap is the tokenizer's max_len (strict when serving).
+MAX_PROMPT_BYTES = 2048
 
 
 class ObservationError(ValueError):
@@ -96,6 +107,33 @@ def _check_image(name: str, img, *, erp: bool) -> np.ndarray:
             f"shape {img.shape}"
         )
     return img
+
+
+def _check_fisheye_pair(pano: np.ndarray) -> np.ndarray:
+    if pano.dtype != np.uint8:
+        raise ObservationError(
+            f"'pano' must have dtype uint8, got {pano.dtype} (shape {pano.shape})"
+        )
+    if (
+        pano.shape[0] != 2
+        or pano.shape[1] != pano.shape[2]
+        or pano.shape[3] != 3
+        or not pano.shape[1]
+    ):
+        raise ObservationError(
+            f"'pano' as a dual fisheye must have shape [2, S, S, 3] (two square lens images), "
+            f"got {pano.shape}"
+        )
+    if pano.shape[1] > MAX_IMAGE_SIDE:
+        raise ObservationError(
+            f"'pano' lenses are {pano.shape[1]} px, larger than {MAX_IMAGE_SIDE} px"
+        )
+    return pano
+
+
+def is_fisheye_pair(pano: np.ndarray) -> bool:
+    """Whether a checked ``pano`` is a dual-fisheye pair [2, S, S, 3] (else an ERP)."""
+    return pano.ndim == 4
 
 
 def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS) -> dict:
@@ -139,7 +177,11 @@ def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS)
             f"(cameras: {', '.join(cameras)})"
         )
     checked_images = {c: _check_image(f"images[{c!r}]", images[c], erp=False) for c in cameras}
-    pano = _check_image("'pano'", obs["pano"], erp=True)
+    pano = obs["pano"]
+    if isinstance(pano, np.ndarray) and pano.ndim == 4:
+        pano = _check_fisheye_pair(pano)
+    else:
+        pano = _check_image("'pano'", pano, erp=True)
 
     state = obs["state"]
     if isinstance(state, list | tuple):
@@ -157,18 +199,26 @@ def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS)
         raise ObservationError(
             f"'state' must have shape ({embodiment.STATE_DIM},), got {state.shape}"
         )
-    bad = np.flatnonzero(~np.isfinite(state))
+    # Checked after the cast to the model's float32: a finite float64 such as 1e300 overflows.
+    with np.errstate(over="ignore", invalid="ignore"):
+        state32 = state.astype(np.float32)
+    bad = np.flatnonzero(~np.isfinite(state32))
     if bad.size:
         where = ", ".join(f"{embodiment.STATE.names[i]} ({state[i]})" for i in bad)
-        raise ObservationError(f"'state' has non-finite values at {where}")
+        kind = "non-finite" if not np.all(np.isfinite(state[bad])) else "out-of-float32-range"
+        raise ObservationError(f"'state' has {kind} values at {where}")
 
     prompt = obs["prompt"]
     if not isinstance(prompt, str) or not prompt.strip():
         raise ObservationError(f"'prompt' must be a non-empty str, got {_describe(prompt)}")
+    # A character is at least one byte: a long prompt is refused without encoding it.
+    size = len(prompt) if len(prompt) > MAX_PROMPT_BYTES else len(prompt.encode("utf-8", "replace"))
+    if size > MAX_PROMPT_BYTES:
+        raise ObservationError(f"'prompt' is {size} bytes, more than {MAX_PROMPT_BYTES}")
     out = {
         "images": checked_images,
         "pano": pano,
-        "state": state.astype(np.float32),
+        "state": state32,
         "prompt": prompt,
     }
     if obs.get("privileged") is not None:
@@ -181,6 +231,16 @@ def validate_observation(obs, cameras: Sequence[str] = embodiment.LOCAL_CAMERAS)
             raise ObservationError("'privileged' has non-finite values")
         out["privileged"] = privileged.astype(np.float32)
     return out
+
+
+def action_limits() -> dict:
+    """The limits every served action is clamped into, for the metadata (JSON-ready)."""
+    return {
+        "lower": [float(v) for v in embodiment.ACTION_LOWER],
+        "upper": [float(v) for v in embodiment.ACTION_UPPER],
+        "clamp": "embodiment.clip_action: each value clipped into [lower, upper]; grippers "
+        "rounded to {0, 1} at 0.5",
+    }
 
 
 # ------------------------------------------------------------------------------ sampler
@@ -249,6 +309,7 @@ class Policy:
         num_steps: int = 10,
         seed: int = 0,
         metadata: Mapping | None = None,
+        fisheye_fov: float = spherical.DEFAULT_FISHEYE_FOV,
     ):
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
@@ -256,6 +317,13 @@ class Policy:
         self.config = model.config
         self.num_steps = int(num_steps)
         self.seed = int(seed)
+        self.fisheye_fov = float(fisheye_fov)  # radians, of each lens of a dual-fisheye 'pano'
+        if not math.pi + spherical.DEFAULT_BLEND_WIDTH <= self.fisheye_fov < 2 * math.pi:
+            # The lenses must overlap by the reprojection's seam band (spherical.py).
+            raise ValueError(
+                f"fisheye_fov must be in [{math.degrees(math.pi + spherical.DEFAULT_BLEND_WIDTH)}"
+                f", 360) degrees, got {math.degrees(self.fisheye_fov)}"
+            )
         self._params = jax.device_put(params)
         self._input_transform = input_transform
         self._output_transform = output_transform
@@ -277,6 +345,12 @@ class Policy:
             "num_steps": self.num_steps,
             "seed": self.seed,
             "observation_keys": list(OBSERVATION_KEYS),
+            "action_limits": action_limits(),
+            "max_prompt_bytes": MAX_PROMPT_BYTES,
+            # 'pano' may be an ERP [P, 2P, 3] or a dual-fisheye pair [2, S, S, 3]
+            "pano_inputs": ["erp", "dual_fisheye"],
+            "fisheye_fov_deg": math.degrees(self.fisheye_fov),
+            "max_prompt_tokens": cfg.max_token_len,  # with the state; the strict tokenizer's
         }
         if metadata:
             self.metadata.update(metadata)
@@ -301,7 +375,11 @@ class Policy:
     def infer(self, obs) -> dict:
         """One raw observation → {"actions": f32 [H, 17] absolute, "policy_timing": {...}}."""
         out = self.infer_batch([obs])
-        return {"actions": out["actions"][0], "policy_timing": out["policy_timing"]}
+        return {
+            "actions": out["actions"][0],
+            "policy_timing": out["policy_timing"],
+            "clamped_values": out["clamped_values"],
+        }
 
     def infer_batch(self, observations: Sequence) -> dict:
         """b raw observations → {"actions": f32 [b, H, 17] absolute, "policy_timing": {...}}.
@@ -314,7 +392,7 @@ class Policy:
         t1 = time.perf_counter()
         actions = np.asarray(jax.device_get(self.sample(batch)), np.float32)  # [b, H, A]
         t2 = time.perf_counter()
-        absolute = self.finish(actions, states)
+        absolute, clamped = self.finish_clamped(actions, states)
         t3 = time.perf_counter()
         timing = {
             "infer_ms": _ms(t3 - t0),
@@ -322,7 +400,7 @@ class Policy:
             "sample_ms": _ms(t2 - t1),
             "output_ms": _ms(t3 - t2),
         }
-        return {"actions": absolute, "policy_timing": timing}
+        return {"actions": absolute, "policy_timing": timing, "clamped_values": clamped}
 
     def prepare_batch(self, observations: Sequence) -> tuple[Observation, np.ndarray]:
         """Check and transform b raw observations: (model Observation [b, ...], raw states
@@ -339,10 +417,27 @@ class Policy:
                 if len(observations) == 1:
                     raise
                 raise ObservationError(f"observation {i}: {e}") from None
-        samples = [_check_sample(self._input_transform(obs), self._expected) for obs in checked]
+        checked = [self._as_erp(obs) for obs in checked]
+        samples = []
+        for i, obs in enumerate(checked):
+            try:
+                sample = self._input_transform(obs)
+            except PromptTooLong as e:
+                where = "" if len(checked) == 1 else f"observation {i}: "
+                raise ObservationError(f"{where}'prompt': {e}") from None
+            samples.append(_check_sample(sample, self._expected))
         batch = jax.tree.map(lambda *xs: np.stack(xs), *samples)
         states = np.stack([obs["state"] for obs in checked])  # [b, 17]
         return Observation.from_dict(batch), states
+
+    def _as_erp(self, obs: dict) -> dict:
+        """A checked observation with a dual-fisheye 'pano' reprojected to an ERP at the model's
+        panorama size (the transform's resize is then the identity)."""
+        if not is_fisheye_pair(obs["pano"]):
+            return obs
+        h, w = self.config.pano_size
+        erp = spherical.dual_fisheye_to_erp(obs["pano"], h, w, fov=self.fisheye_fov)
+        return {**obs, "pano": np.clip(np.rint(erp), 0, 255).astype(np.uint8)}
 
     def sample(self, observation: Observation) -> jax.Array:
         """The model's chunk [b, H, A] (normalised, padded) from the KV-cached sampler.
@@ -352,14 +447,20 @@ class Policy:
         return self._sample(self._params, self._rng, observation)
 
     def finish(self, actions: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """Model chunks [b, H, A] → absolute actions f32 [b, H, 17], checked finite."""
+        """Model chunks [b, H, A] → absolute actions f32 [b, H, 17], checked finite and clamped
+        into the robot's limits (``embodiment.clip_action``)."""
+        return self.finish_clamped(actions, states)[0]
+
+    def finish_clamped(self, actions: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, int]:
+        """:meth:`finish` and the number of action values the clamp changed."""
         absolute = np.asarray(self._output_transform(actions, states), np.float32)
         expected = (states.shape[0], self.config.action_horizon, embodiment.ACTION_DIM)
         if absolute.shape != expected:
             raise PolicyError(f"output_transform returned shape {absolute.shape}, not {expected}")
         if not np.all(np.isfinite(absolute)):
             raise PolicyError("the model produced non-finite actions; nothing is sent to the robot")
-        return absolute
+        clamped = embodiment.clip_action(absolute)
+        return clamped, int(np.count_nonzero(clamped != absolute))
 
     def warmup(self, batch_sizes: Sequence[int] = (1,)) -> dict[int, float]:
         """Compile the sampler for each batch size by running the whole path once.
@@ -388,6 +489,12 @@ def checkpoint_steps_dir(directory: str | os.PathLike) -> Path:
     if not directory.exists():
         raise FileNotFoundError(f"checkpoint directory {directory} does not exist")
     return directory / "checkpoints" if (directory / "checkpoints").is_dir() else directory
+
+
+def _run_name(steps_dir: Path) -> str:
+    """``runs/<name>/checkpoints`` → ``<name>``; a bare steps folder → its own name."""
+    steps_dir = Path(steps_dir).resolve()
+    return steps_dir.parent.name if steps_dir.name == "checkpoints" else steps_dir.name
 
 
 def model_config_from_meta(meta: Mapping, *, where: str = "checkpoint") -> ModelConfig:
@@ -469,5 +576,6 @@ def load_policy(
         output_transform=output_transform,
         num_steps=num_steps,
         seed=seed,
-        metadata={"checkpoint": str(directory), "step": int(meta.get("step", -1))},
+        # The run's name, not its path: metadata goes to every client.
+        metadata={"checkpoint": _run_name(directory), "step": int(meta.get("step", -1))},
     )
