@@ -3,8 +3,18 @@
 
 Action (``embodiment.ACTION``, absolute, 25 Hz): 12 arm joint position targets, 2 binary gripper
 commands (1 = closed), base velocity (v_x, v_y, ω) in the ROBOT frame. Actions are clipped into
-the embodiment's limits and the grippers rounded to {0, 1}. The robot's base servos take world
-rates, so every physics substep rotates (v_x, v_y) by the current base yaw.
+the embodiment's limits and the grippers rounded to {0, 1}.
+
+Base: the commanded twist goes through the real base's mode selection and mode kinematics
+(``panovla_jax.teleop.base_modes.base_step`` with :data:`BASE_MODES`, the paper's rule: after
+each 0.2 s dwell the lowest-cost of spin / dual Ackermann / crab), and the base moves by the
+selected mode's executable twist (spin: v = 0; crab: ω = 0; Ackermann: v_y = 0, radius ≥ its
+minimum). Idealised: wheel re-steering is instantaneous (a switch takes effect within the
+control step) and the wheels do not slip; the planar base joints are driven by velocity servos
+at the executed twist. The servos take world rates, so every physics substep rotates the
+executed (v_x, v_y) by the current base yaw. The mode, the executed twist and whether the mode
+switched are reported (:class:`EnvState` fields, ``MujocoEnv.info``); recorders store the
+executed twist as the action, so data and policies only ever see executable commands.
 
 State (``embodiment.STATE``): arm joint positions, the gripper commands currently applied
 (1 = closed), and the base pose (x, y, θ) relative to the episode's start pose, expressed in the
@@ -15,8 +25,10 @@ draws its spatial setting (unless fixed) and its layout from ``keys[i]``. ``Mujo
 does the same with one such key, so ``MujocoEnv.reset(env_keys(rng, n)[i])`` starts from exactly
 env ``i``'s initial state.
 
-Episodes: stage flags are latched and in order (``sim.tasks.base.latch_stages``); ``success`` is
-"every stage complete", ``done`` is success or ``t >= max_steps``. Done envs keep simulating
+Episodes: each stage flag is latched when its condition first holds, independently of the
+others, as the paper credits stages (``sim.tasks.base.latch_stages``; ``in_order_stages=True``
+keeps the stricter in-order crediting); ``success`` is "every stage complete", ``done`` is
+success or ``t >= max_steps``. Done envs keep simulating
 (their flags stay latched); callers that want fresh episodes call ``reset`` again.
 
 Shapes: ``n`` envs, ``k`` stages.
@@ -36,10 +48,33 @@ from mujoco import mjx
 
 from panovla_jax import embodiment
 from panovla_jax.robot import mjcf as robot_mjcf
+from panovla_jax.teleop import base_modes
 from sim import scene
 from sim.render import CameraSpec, Renderer
 from sim.tasks import get_task
 from sim.tasks.base import SceneIndex, Task, build_model, layout_structure
+
+
+# The simulated base's mode switching: the real base's rule and defaults (no cost filter, which
+# needs state the pure step does not carry).
+BASE_MODES = base_modes.ModeConfig()
+INITIAL_MODE = base_modes.MODE_INDEX[BASE_MODES.initial_mode]
+
+
+def base_mode_step(mode, since, t, command, xp=np):
+    """Mode selection + execution of one control step of one env (or a batch, [...]).
+
+    Args: mode [...] int (``base_modes.MODE_INDEX``), since [...] int control step at which it
+      was selected (-1: not yet), t [...] int the step being taken, command [..., 3] robot-frame
+      twist.
+    Returns: (mode, since, twist [..., 3] executed, switched [...] bool).
+    """
+    since = xp.asarray(since)
+    elapsed = xp.where(since < 0, base_modes.FRESH, (t - since) * embodiment.CONTROL_DT)
+    mode, restart, twist, switched = base_modes.base_step(
+        mode, elapsed, xp.asarray(command, xp.float32), BASE_MODES, xp
+    )
+    return mode, xp.where(restart, t, since).astype(xp.int32), twist, switched
 
 
 def env_keys(rng: jax.Array, num_envs: int) -> jax.Array:
@@ -54,8 +89,16 @@ def _wrap(angle, xp):
 class TaskSim:
     """Everything both envs share about one task: model, name lookups, reset and action logic."""
 
-    def __init__(self, task: Task, *, setting: str | None, max_steps: int | None):
+    def __init__(
+        self,
+        task: Task,
+        *,
+        setting: str | None,
+        max_steps: int | None,
+        in_order_stages: bool = False,
+    ):
         self.task = task
+        self.in_order_stages = bool(in_order_stages)  # credit stage k only after 0..k-1
         self.model = _compiled_model(task.name)
         self.index = SceneIndex.build(self.model, task, layout_structure(task))
         self.fixed_setting = None if setting is None else task.setting_index(setting)
@@ -108,9 +151,10 @@ class TaskSim:
         ctrl = _set(ctrl, self.index.arm_actuator, action[embodiment.ACTION.arm], xp)
         return _set(ctrl, self.index.gripper_actuator, action[embodiment.ACTION.gripper], xp)
 
-    def base_ctrl(self, ctrl, qpos, action, xp=np):
-        """ctrl [nu] with the base servos set to the world rates of the robot-frame command."""
-        world = world_rates(qpos[self.index.base_qpos[2]], action[embodiment.ACTION.base], xp)
+    def base_ctrl(self, ctrl, qpos, twist, xp=np):
+        """ctrl [nu] with the base servos set to the world rates of the robot-frame ``twist``
+        [3] (the executed one, after mode selection)."""
+        world = world_rates(qpos[self.index.base_qpos[2]], twist, xp)
         return _set(ctrl, self.index.base_actuator, xp.stack(world), xp)
 
     def state(self, qpos, ctrl, start_pose, xp=np):
@@ -129,7 +173,9 @@ class TaskSim:
         """(stages [k], memory, mocap_pos [nmocap, 3]) after a step of one env."""
         view = self.index.view(data)
         memory = self.task.update_memory(memory, view, layout, xp)
-        stages = self.task.stage_flags(stages, view, memory, layout, xp)
+        stages = self.task.stage_flags(
+            stages, view, memory, layout, xp, in_order=self.in_order_stages
+        )
         mocap = data.mocap_pos
         for name, pos in self.task.mocap_pos(memory, layout, xp).items():
             mocap = _set(mocap, self.index.layout_mocap[name], pos, xp)
@@ -167,7 +213,7 @@ class EnvState:
 
     data: mjx.Data  # MJX physics state
     obs: dict  # "state": [n, 17]; with rendering, "images": {camera: {"rgb", "depth", "seg"}}
-    stages: jax.Array  # [n, k] bool latched in-order stage flags
+    stages: jax.Array  # [n, k] bool latched stage flags (independent, or in order if so built)
     success: jax.Array  # [n] bool every stage complete
     done: jax.Array  # [n] bool success or t >= max_steps
     t: jax.Array  # [n] int32 control steps taken
@@ -175,6 +221,10 @@ class EnvState:
     start_pose: jax.Array  # [n, 3] world base pose at reset (x, y, yaw)
     layout: dict  # the sampled layouts (Layout pytree)
     memory: dict  # task memory (e.g. which stains are wiped)
+    base_mode: jax.Array  # [n] int32 base mode executing (base_modes.MODE_INDEX)
+    mode_since: jax.Array  # [n] int32 control step the mode was selected at (-1: not yet)
+    base_twist: jax.Array  # [n, 3] robot-frame twist the base executed in the last step
+    mode_switched: jax.Array  # [n] bool the mode changed in the last step
 
 
 class Env:
@@ -189,6 +239,7 @@ class Env:
       image_size: side of the square local views (pixels).
       pano_height: ERP panorama height H (the panorama is [H, 2H]).
       local_cameras: which local cameras to render.
+      in_order_stages: credit a stage only once all earlier ones are (default: independently).
     """
 
     def __init__(
@@ -202,11 +253,17 @@ class Env:
         image_size: int = 224,
         pano_height: int = 128,
         local_cameras: Sequence[str] = embodiment.LOCAL_CAMERAS,
+        in_order_stages: bool = False,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
-        self.sim = TaskSim(get_task(task_name), setting=setting, max_steps=max_steps)
+        self.sim = TaskSim(
+            get_task(task_name),
+            setting=setting,
+            max_steps=max_steps,
+            in_order_stages=in_order_stages,
+        )
         self.task = self.sim.task
         self.mj_model = self.sim.model
         self.mjx_model = mjx.put_model(self.mj_model)
@@ -258,24 +315,29 @@ class Env:
         stages, memory, mocap = sim.progress(data, stages0, memory, layout, jnp)
         data = data.replace(mocap_pos=mocap)
         start = layout["base"].astype(jnp.float32)
-        return self._finish(data, stages, memory, layout, setting, start, jnp.int32(0))
+        base = (jnp.int32(INITIAL_MODE), jnp.int32(-1), jnp.zeros(3, jnp.float32), jnp.bool_(False))
+        return self._finish(data, stages, memory, layout, setting, start, jnp.int32(0), base)
 
     def _step_one(self, state: EnvState, action):
         sim = self.sim
         data = state.data.replace(ctrl=sim.action_ctrl(state.data.ctrl, action, jnp))
+        base = base_mode_step(
+            state.base_mode, state.mode_since, state.t, action[embodiment.ACTION.base], jnp
+        )
+        twist = base[2]
 
         def substep(_, d):
-            d = d.replace(ctrl=sim.base_ctrl(d.ctrl, d.qpos, action, jnp))
+            d = d.replace(ctrl=sim.base_ctrl(d.ctrl, d.qpos, twist, jnp))
             return mjx.step(self.mjx_model, d)
 
         data = jax.lax.fori_loop(0, sim.substeps, substep, data)
         stages, memory, mocap = sim.progress(data, state.stages, state.memory, state.layout, jnp)
         data = data.replace(mocap_pos=mocap)
         return self._finish(
-            data, stages, memory, state.layout, state.setting, state.start_pose, state.t + 1
+            data, stages, memory, state.layout, state.setting, state.start_pose, state.t + 1, base
         )
 
-    def _finish(self, data, stages, memory, layout, setting, start, t):
+    def _finish(self, data, stages, memory, layout, setting, start, t, base):
         obs = {"state": self.sim.state(data.qpos, data.ctrl, start, jnp)}
         if self.renderer is not None:
             obs["images"] = self.renderer.render(data)
@@ -291,6 +353,10 @@ class Env:
             start_pose=start,
             layout=layout,
             memory=memory,
+            base_mode=base[0],
+            mode_since=base[1],
+            base_twist=base[2],
+            mode_switched=base[3],
         )
 
 
@@ -312,11 +378,25 @@ class MujocoEnv:
     Attributes after :meth:`reset`: ``model``, ``data`` (MjModel / MjData), ``layout`` (numpy
     Layout), ``memory``, ``stages`` [k] bool, ``stage_frames`` [k] int (first control step at
     which each stage was complete, -1 if not yet), ``t``, ``success``, ``done``, ``setting``
-    (name), ``instruction``, ``start_pose`` [3].
+    (name), ``instruction``, ``start_pose`` [3], ``info`` (the base after the last step:
+    ``"base_mode"`` name, ``"base_mode_index"``, ``"base_twist"`` [3] executed, robot frame,
+    ``"mode_switched"``).
     """
 
-    def __init__(self, task_name: str, *, setting: str | None = None, max_steps: int | None = None):
-        self.sim = TaskSim(get_task(task_name), setting=setting, max_steps=max_steps)
+    def __init__(
+        self,
+        task_name: str,
+        *,
+        setting: str | None = None,
+        max_steps: int | None = None,
+        in_order_stages: bool = False,
+    ):
+        self.sim = TaskSim(
+            get_task(task_name),
+            setting=setting,
+            max_steps=max_steps,
+            in_order_stages=in_order_stages,
+        )
         self.task = self.sim.task
         self.model = self.sim.model
         self.data = mujoco.MjData(self.model)
@@ -353,6 +433,8 @@ class MujocoEnv:
         self.stages = np.zeros(len(self.task.stages), bool)
         self.stage_frames = np.full(len(self.task.stages), -1, np.int64)
         self.t = 0
+        self._mode, self._mode_since = INITIAL_MODE, -1
+        self._set_info(np.zeros(3), False)
         self._progress()
         return self.obs()
 
@@ -365,8 +447,13 @@ class MujocoEnv:
             raise ValueError(f"action must be [{embodiment.ACTION_DIM}], got {action.shape}")
         action = embodiment.clip_action(action, np)
         self.data.ctrl[:] = self.sim.action_ctrl(self.data.ctrl, action, np)
+        mode, self._mode_since, v, switched = base_mode_step(
+            self._mode, self._mode_since, self.t, action[embodiment.ACTION.base], np
+        )
+        self._mode = int(mode)
+        v = np.asarray(v, np.float64)
+        self._set_info(v, bool(switched))
         # The same rates as TaskSim.base_ctrl, written into ctrl in place (this loop is hot).
-        v = action[embodiment.ACTION.base]
         yaw_adr, act = self.index.base_qpos[2], self.index.base_actuator
         for _ in range(self.sim.substeps):
             self.data.ctrl[act] = world_rates(self.data.qpos[yaw_adr], v, np)
@@ -374,6 +461,25 @@ class MujocoEnv:
         self.t += 1
         self._progress()
         return self.obs()
+
+    def preview_base(self, command) -> np.ndarray:
+        """The robot-frame twist [3] the next :meth:`step` would execute for the base command
+        ``command`` [3] (mode selection included; nothing changes)."""
+        command = np.clip(
+            np.asarray(command, np.float64),
+            embodiment.ACTION_LOWER[embodiment.ACTION.base],
+            embodiment.ACTION_UPPER[embodiment.ACTION.base],
+        )
+        _, _, twist, _ = base_mode_step(self._mode, self._mode_since, self.t, command, np)
+        return np.asarray(twist, np.float64)
+
+    def _set_info(self, twist, switched: bool):
+        self.info = {
+            "base_mode": base_modes.MODE_ORDER[self._mode].value,
+            "base_mode_index": self._mode,
+            "base_twist": np.array(twist, np.float64),
+            "mode_switched": switched,
+        }
 
     def _progress(self):
         stages, self.memory, mocap = self.sim.progress(

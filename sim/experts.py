@@ -4,13 +4,21 @@ An expert reads object poses straight from ``MujocoEnv`` (the privileged state) 
 env's 17-D absolute action at 25 Hz. Each is a script of motion primitives, written as Python
 generators that yield one action per control step:
 
-- ``drive``: a holonomic P-controller that takes the base to a world pose (x, y, yaw),
-  commanding the robot-frame (v_x, v_y, ω) the env expects; the arm targets stay put, so a held
-  object (or a grasped curtain handle, or a cloth pressed on a table) travels with the base;
+- ``drive``: takes the base to a world pose (x, y, yaw) in motions one base mode executes
+  exactly (the simulated base, like the real one, runs one of spin / dual Ackermann / crab at a
+  time): spin in place to the goal yaw, then translate with the yaw held (ω = 0: crab, or
+  Ackermann when the offset is straight ahead), re-spinning only if the yaw drifts out of a
+  band; each phase is a P-controller on the remaining error. The arm targets stay put, so a
+  held object (or a grasped curtain handle, or a cloth pressed on a table) travels with the
+  base;
 - ``move_tcp``: a straight-line Cartesian motion of one gripper's tool-centre point (position
   interpolated, orientation slerped) at a capped speed, with joint targets from mink
   differential IK on the robot's own model (base and the other arm frozen, joint limits on);
-- ``grip`` / ``hold``: change a gripper command and wait.
+- ``grip`` / ``hold``: change a gripper command and wait;
+- ``crab``: sideways at a fixed v_y (ω = 0) until a condition holds.
+
+:func:`run_episode` records the twist the env's base executed (after mode selection) as the
+action's base part, so demonstrations only hold commands the base can execute.
 
 Targets come from the scene at the moment a primitive starts, so the scripts adapt to the
 randomised layouts. Shapes: actions are [17] float32 in ``embodiment.ACTION`` layout.
@@ -187,9 +195,13 @@ class Expert(abc.ABC):
         tol_yaw: float = 0.015,
         max_steps: int = 250,
     ) -> Iterator[np.ndarray]:
-        """Take the base to the world pose ``goal`` (x, y, yaw)."""
+        """Take the base to the world pose ``goal`` (x, y, yaw): spin, then translate."""
         goal = np.asarray(goal, dtype=np.float64)
         gain, w_gain = 3.0, 4.0
+        # Translating with ω = 0 leaves the yaw where the spin put it; a fresh spin is needed
+        # only if it drifts out of this band (the final check still asks for tol_yaw).
+        band = 3.0 * tol_yaw
+        spinning = True
         for _ in range(max_steps):
             pose = self.base_pose()
             err = goal[:2] - pose[:2]
@@ -202,13 +214,21 @@ class Expert(abc.ABC):
                 and abs(qvel[2]) < 0.1
             ):
                 break
-            v = gain * err
-            speed = np.linalg.norm(v)
-            if speed > v_max:
-                v *= v_max / speed
-            c, s = np.cos(pose[2]), np.sin(pose[2])
-            w = float(np.clip(w_gain * err_yaw, -w_max, w_max))
-            self.base_cmd = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], w])
+            xy_done = np.linalg.norm(err) < tol_xy
+            if spinning:
+                spinning = abs(err_yaw) >= (tol_yaw if xy_done else 0.5 * tol_yaw)
+            else:
+                spinning = abs(err_yaw) > (tol_yaw if xy_done else band)
+            if spinning:
+                w = float(np.clip(w_gain * err_yaw, -w_max, w_max))
+                self.base_cmd = np.array([0.0, 0.0, w])
+            else:
+                v = gain * err
+                speed = np.linalg.norm(v)
+                if speed > v_max:
+                    v *= v_max / speed
+                c, s = np.cos(pose[2]), np.sin(pose[2])
+                self.base_cmd = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], 0.0])
             yield self._action()
         self.base_cmd = np.zeros(3)
 
@@ -496,19 +516,24 @@ def run_episode(
     """Reset ``env`` from ``key`` (in ``setting``, if given), roll the expert out until success
     or ``max_steps``.
 
-    Returns {"success", "steps", "stages" [k] bool, "stage_frames" [k] int, "setting"} and,
-    with ``record``, per frame "states" [t, 17] and "actions" [t, 17] (t = steps + 1 frames:
-    the observation before each action, then the final observation, whose action is the
-    expert's next (hold) command), and "frames": ``frame_hook(env)`` of each frame (e.g. the
-    poses a renderer needs) when a hook is given.
+    Returns {"success", "steps", "stages" [k] bool, "stage_frames" [k] int, "setting",
+    "modes" [steps] int8 (the base mode of each step, ``base_modes.MODE_INDEX``), "moving"
+    [steps] bool (the base executed a non-zero twist)} and, with ``record``, per frame "states"
+    [t, 17] and "actions" [t, 17] (t = steps + 1 frames: the observation before each action,
+    then the final observation, whose action is the expert's next (hold) command), and
+    "frames": ``frame_hook(env)`` of each frame (e.g. the poses a renderer needs) when a hook is
+    given. A recorded action's base part is the twist the base executes for it (the selected
+    mode's executable twist), not the expert's raw command.
     """
     obs = env.reset(key, setting)
     expert.reset()
-    states, actions, frames = [], [], []
+    states, actions, frames, modes, moving = [], [], [], [], []
 
     def keep(action):
         states.append(obs["state"])
-        actions.append(action)
+        executed = np.array(action, np.float32)
+        executed[embodiment.ACTION.base] = env.preview_base(action[embodiment.ACTION.base])
+        actions.append(executed)
         if frame_hook is not None:
             frames.append(frame_hook(env))
 
@@ -517,6 +542,8 @@ def run_episode(
         if record:
             keep(action)
         obs = env.step(action)
+        modes.append(env.info["base_mode_index"])
+        moving.append(bool(np.any(env.info["base_twist"] != 0.0)))
         if expert.finished and not env.success:
             break
     if record:
@@ -527,6 +554,8 @@ def run_episode(
         "stages": env.stages.copy(),
         "stage_frames": env.stage_frames.copy(),
         "setting": env.setting,
+        "modes": np.asarray(modes, np.int8),
+        "moving": np.asarray(moving, bool),
     }
     if record:
         out.update(

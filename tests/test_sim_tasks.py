@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sim import scene
+from sim import metrics, scene
 from sim.tasks import TASKS, get_task, move_block, move_pen, open_curtain, wipe_table
 from sim.tasks.base import SceneIndex, build_model, latch_stages, layout_structure
 
@@ -54,20 +54,95 @@ def test_registry_and_settings():
         get_task("fold_laundry")
 
 
-def test_latch_stages_in_order_and_sticky():
+def test_latch_stages_independent_by_default_and_sticky():
+    """The paper's crediting: a later stage done while an earlier one is not still counts."""
     prev = np.zeros(3, bool)
-    # Stage 2's condition alone completes nothing: stages complete in order.
     out = latch_stages(prev, [False, False, True])
-    assert not out.any()
-    # Stages 0 and 1 complete in the same step.
-    out = latch_stages(out, [True, True, False])
-    assert out.tolist() == [True, True, False]
+    assert out.tolist() == [False, False, True]
     # Once complete a stage stays complete, whatever its condition does.
-    out = latch_stages(out, [False, False, True])
+    out = latch_stages(out, [True, False, False])
+    assert out.tolist() == [True, False, True]
+    out = latch_stages(out, [False, True, False])
     assert out.tolist() == [True, True, True]
     # The jnp version agrees.
-    j = latch_stages(jnp.array([True, False, False]), [jnp.bool_(False), True, True], jnp)
+    j = latch_stages(jnp.array([False, False, True]), [jnp.bool_(False), True, False], jnp)
+    assert np.asarray(j).tolist() == [False, True, True]
+
+
+def test_latch_stages_in_order_option():
+    prev = np.zeros(3, bool)
+    # Stage 2's condition alone completes nothing: stages complete in order.
+    out = latch_stages(prev, [False, False, True], in_order=True)
+    assert not out.any()
+    # Stages 0 and 1 complete in the same step.
+    out = latch_stages(out, [True, True, False], in_order=True)
+    assert out.tolist() == [True, True, False]
+    out = latch_stages(out, [False, False, True], in_order=True)
+    assert out.tolist() == [True, True, True]
+    j = latch_stages(
+        jnp.array([True, False, False]), [jnp.bool_(False), True, True], jnp, in_order=True
+    )
     assert np.asarray(j).tolist() == [True, True, True]
+
+
+def test_metrics_final_stage_can_exceed_sr_with_independent_stages():
+    """Hand-made trials: with stages credited on their own, the last stage's completion, the
+    cumulative line and SR differ, as in the paper's Wipe Table figure."""
+    flags = [[False, False, True], [True, False, False], [False, True, True]]
+    raw = np.zeros(3, bool)
+    trials = []
+    for f in flags:
+        trials.append(latch_stages(raw, f))
+    r = metrics.evaluate(np.stack(trials), ("a", "b", "c"))
+    assert r.stage_rate == pytest.approx((1 / 3, 1 / 3, 2 / 3))
+    assert r.cumulative == pytest.approx((1 / 3, 0.0, 0.0))
+    assert r.sr == 0.0 and r.scr == pytest.approx(4 / 9)
+    in_order = np.stack([latch_stages(raw, f, in_order=True) for f in flags])
+    assert metrics.evaluate(in_order, ("a", "b", "c")).stage_rate == pytest.approx((1 / 3, 0, 0))
+
+
+def test_wipe_table_six_stages_credited_on_their_own():
+    """Wipe Table: returning the cloth is two stages, neither credited by the cloth lying at
+    its start before it was ever carried away; a wipe can count before a missed grasp flag."""
+    task = get_task("wipe_table")
+    assert task.stages == (
+        "grasp_cloth", "wipe_stain_1", "wipe_stain_2", "wipe_stain_3",
+        "bring_back_cloth", "release_cloth",
+    )  # fmt: skip
+    layout = jax.tree.map(np.asarray, task.sample_layout(jax.random.key(0), jnp.int32(0)))
+    start = np.asarray(layout["aux"]["cloth_start"], np.float64)
+    far = np.array([[5.0, 5.0, 5.0]] * 2)
+
+    def view(cloth, tcp=far, grip=(0.0, 0.0)):
+        return {
+            "body_pos": {"cloth": np.asarray(cloth, np.float64)},
+            "body_quat": {},
+            "joint": {},
+            "tcp": dict(zip(("left", "right"), tcp)),
+            "grip": dict(zip(("left", "right"), grip)),
+            "base": np.zeros(3),
+        }
+
+    def step(stages, memory, v):
+        memory = task.update_memory(memory, v, layout)
+        return task.stage_flags(stages, v, memory, layout), memory
+
+    stages, memory = np.zeros(6, bool), task.init_memory(layout)
+    # At rest where it started, free: nothing is credited.
+    stages, memory = step(stages, memory, view(start))
+    assert not stages.any()
+    # Held flat on the table (never lifted 2 cm) over stain 2: that wipe counts, grasp does not.
+    s2 = np.asarray(layout["mocap"]["stain_2"], np.float64)
+    on = np.array([s2[0], s2[1], start[2]])
+    stages, memory = step(stages, memory, view(on, tcp=np.array([on, far[1]]), grip=(1.0, 0.0)))
+    assert stages.tolist() == [False, False, True, False, False, False]
+    # Carried back over the start (held): brought back; then let go there: released.
+    back = view(start, tcp=np.array([start, far[1]]), grip=(1.0, 0.0))
+    stages, memory = step(stages, memory, back)
+    assert stages[4] and not stages[5]
+    stages, memory = step(stages, memory, view(start))
+    assert stages.tolist() == [False, False, True, False, True, True]
+    assert wipe_table.AWAY_DISTANCE < np.linalg.norm(s2[:2] - start[:2])
 
 
 @pytest.mark.parametrize("name", list(TASKS))

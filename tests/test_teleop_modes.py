@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from panovla_jax import embodiment
 from panovla_jax.robot import BaseMode, wheels
-from panovla_jax.teleop.base_modes import ModeConfig, ModeSelector, matching_costs
+from panovla_jax.teleop.base_modes import DAMPED, ModeConfig, ModeSelector, matching_costs
 
 DT = embodiment.CONTROL_DT
 
@@ -80,11 +82,31 @@ def _switches(selector: ModeSelector, seed: int) -> tuple[int, BaseMode]:
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_no_chattering_on_a_noisy_constant_intent(seed):
+def test_damped_option_does_not_chatter_on_a_noisy_constant_intent(seed):
     for initial in (BaseMode.ACKERMANN, BaseMode.CRAB):
-        switches, last = _switches(ModeSelector(ModeConfig(initial_mode=initial)), seed)
+        cfg = dataclasses.replace(DAMPED, initial_mode=initial)
+        switches, last = _switches(ModeSelector(cfg), seed)
         assert switches <= 1
         assert last is BaseMode.ACKERMANN
+
+
+def test_paper_rule_takes_the_cheapest_mode_after_each_dwell():
+    """(0.3, 0.12, 0.4): Ackermann costs 0.0144, crab 0.0151. Started in crab (as after a side
+    step), the default rule keeps crab for one dwell only, then takes Ackermann."""
+    sel = ModeSelector()
+    _run(sel, [(0.0, 0.3, 0.0)] * 2)
+    assert sel.mode is BaseMode.CRAB
+    costs = matching_costs(0.3, 0.12, 0.4, sel.config.rotation_radius)
+    assert costs[BaseMode.ACKERMANN] < costs[BaseMode.CRAB]
+    cmds = _run(sel, [(0.3, 0.12, 0.4)] * 10, t0=2 * DT)
+    switched = next(k for k, c in enumerate(cmds) if c.mode is BaseMode.ACKERMANN)
+    # Crab was selected at t = 0; the dwell (0.2 s) ends at the cycle at t = 0.2 s.
+    assert (switched + 2) * DT == pytest.approx(sel.config.dwell)
+    assert all(c.mode is BaseMode.ACKERMANN for c in cmds[switched:])
+    # The damped option keeps the costlier crab: Ackermann does not win by half crab's cost.
+    damped = ModeSelector(DAMPED)
+    _run(damped, [(0.0, 0.3, 0.0)] * 2)
+    assert all(c.mode is BaseMode.CRAB for c in _run(damped, [(0.3, 0.12, 0.4)] * 100, 2 * DT))
 
 
 def test_without_filter_and_hysteresis_the_same_stream_would_chatter():

@@ -10,6 +10,7 @@ import dataclasses
 import json
 
 from panovla_jax.models.panovla import ModelConfig
+from panovla_jax.training.freeze import NAMED_FILTERS
 from panovla_jax.training.optimizer import OptimizerConfig
 
 
@@ -48,6 +49,36 @@ class TrainConfig:
     overwrite: bool = False  # allow replacing a run directory of a different config
     pretrained: str = ""  # public π0.5 params checkpoint to start from (empty = random init)
     pano_encoder: str = ""  # pretrained panorama encoder (experiments.pretrain_pano output)
+    allow_random_frozen: bool = False  # let frozen groups keep a random init (tests, debugging)
+
+    def random_frozen(self) -> list[tuple[str, str]]:
+        """The frozen groups no weights are loaded for: [(group, override that loads them)].
+
+        ``lm`` is loaded by ``pretrained=`` (a π0.5 params checkpoint); ``pano_encoder`` (only
+        the panovla method has one) by ``pano_encoder=``. Groups named by regex are not judged.
+        """
+        frozen = set(self.frozen)
+        out = []
+        if {"lm", NAMED_FILTERS["lm"]} & frozen and not self.pretrained:
+            out.append(("lm", "pretrained=PATH (a π0.5 params checkpoint)"))
+        has_encoder = self.model.method == "panovla"
+        if has_encoder and {"pano_encoder", NAMED_FILTERS["pano_encoder"]} & frozen:
+            if not self.pano_encoder:
+                out.append(("pano_encoder", "pano_encoder=PATH (experiments.pretrain_pano)"))
+        return out
+
+    def check_frozen_sources(self) -> None:
+        """Stop (ValueError naming the override) when a frozen group would stay at its random
+        init, unless ``allow_random_frozen``: a frozen random Gemma or panorama encoder trains
+        nothing useful and says nothing about it."""
+        missing = self.random_frozen()
+        if missing and not self.allow_random_frozen:
+            groups = ", ".join(g for g, _ in missing)
+            how = "; ".join(f"for {g} pass {o}" for g, o in missing)
+            raise ValueError(
+                f"config {self.name!r} freezes {groups} but loads no weights for it: {how}, "
+                "or pass allow_random_frozen=true to train around a random frozen init"
+            )
 
     @property
     def run_dir(self) -> str:

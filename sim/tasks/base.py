@@ -20,9 +20,14 @@ View (a dict pytree built by :class:`SceneIndex.view` from ``MjData`` or one env
   ``"grip"``: {arm: scalar} gripper command currently applied (0 open .. 1 closed);
   ``"base"``: [3] world base pose (x, y, yaw).
 
-Stage semantics: a stage's raw condition may flicker; the env latches it (once complete, it stays
-complete) and stages complete in order (stage k can only complete once stages 0..k-1 have), see
-:func:`latch_stages`.
+Stage semantics (the paper's): a stage's raw condition may flicker; the env latches it (once
+complete, it stays complete) the first time it holds, independently of the other stages, so a
+later stage can be credited while an earlier one is not (the paper's Wipe Table final-stage
+completion exceeds its SR). SR = every stage complete; SCR = mean fraction of applicable stages.
+Crediting in order (stage k only once stages 0..k-1 have) stays available, see
+:func:`latch_stages`. Because stages latch on their own, a condition must not hold in a state
+the task starts from (e.g. "the cloth rests at its start" holds at reset): such conditions
+include the task memory of the event that makes them meaningful (the cloth was picked up).
 """
 
 from __future__ import annotations
@@ -43,11 +48,14 @@ Layout = dict
 Memory = dict
 
 
-def latch_stages(prev, raw, xp=np):
-    """Latched, in-order stage flags. ``prev``, ``raw``: [k] bool -> [k] bool.
+def latch_stages(prev, raw, xp=np, *, in_order: bool = False):
+    """Latched stage flags. ``prev``, ``raw``: [k] bool -> [k] bool.
 
+    Independent (default): ``out[j] = prev[j] or raw[j]``. In order:
     ``out[j] = prev[j] or (raw[j] and out[j-1])`` (with ``out[-1]`` = true).
     """
+    if not in_order:
+        return xp.stack([xp.logical_or(prev[j], raw[j]) for j in range(len(raw))])
     out = []
     ok = xp.asarray(True)
     for j in range(len(raw)):
@@ -95,7 +103,7 @@ class Task(abc.ABC):
 
     name: str  # registry name, e.g. "move_pen"
     settings: tuple[str, ...]  # spatial settings of the task (paper's Table "Task taxonomy")
-    stages: tuple[str, ...]  # stage names, in the order they must complete
+    stages: tuple[str, ...]  # stage names, in the task's natural order
     max_steps: int  # default episode length in 25 Hz control steps
     tracked_bodies: tuple[str, ...] = ()  # bodies whose world pose the predicates read
     tracked_joints: tuple[str, ...] = ()  # joints (1-DoF) whose qpos the predicates read
@@ -140,15 +148,17 @@ class Task(abc.ABC):
             )
         return self.settings.index(setting)
 
-    def stage_flags(self, prev, view: View, memory: Memory, layout: Layout, xp=np):
-        """Latched in-order stage flags [k] after a step (see :func:`latch_stages`)."""
+    def stage_flags(
+        self, prev, view: View, memory: Memory, layout: Layout, xp=np, *, in_order: bool = False
+    ):
+        """Latched stage flags [k] after a step (see :func:`latch_stages`)."""
         raw = [xp.asarray(c) for c in self.conditions(view, memory, layout, xp)]
         if len(raw) != len(self.stages):
             raise ValueError(
                 f"task {self.name!r}: conditions() gave {len(raw)} values for "
                 f"{len(self.stages)} stages"
             )
-        return latch_stages(prev, raw, xp)
+        return latch_stages(prev, raw, xp, in_order=in_order)
 
 
 def build_model(task: Task) -> mujoco.MjModel:

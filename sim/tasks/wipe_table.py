@@ -10,10 +10,13 @@ closed gripper and touching the table, passes with its centre within 5 cm of the
 the env keeps the wiped flags in its task memory and sinks wiped stains out of sight into the
 table. Stains are numbered by their distance from the cloth's start.
 
-Stages:
+Stages (six, as the paper's Wipe Table SCRs over 15 trials, multiples of 1/90, imply; each is
+credited on its own, so the task memory records the cloth's trip away from its start):
   ``grasp_cloth``: the cloth is lifted at least 2 cm above its resting height;
   ``wipe_stain_1`` .. ``wipe_stain_3``: that stain is wiped;
-  ``return_cloth``: the cloth rests within 6 cm of where it started, released.
+  ``bring_back_cloth``: the cloth, held by a closed gripper, is back within 6 cm (in the plane)
+  of where it started, after having been carried at least 20 cm away from there;
+  ``release_cloth``: after that trip the cloth rests within 6 cm of where it started, released.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ ON_TABLE_TOL = 0.012  # m above rest that still counts as touching the table
 RETURN_RADIUS = 0.06  # m
 HOLD_RADIUS = 0.05  # m
 HIDDEN_DEPTH = 0.01  # m below the table top where wiped stains go
+AWAY_DISTANCE = 0.2  # m from its start (held) that counts as the cloth's trip away
 
 
 class WipeTable(Task):
@@ -48,7 +52,7 @@ class WipeTable(Task):
     stages = (
         ("grasp_cloth",)
         + tuple(f"wipe_stain_{i + 1}" for i in range(NUM_STAINS))
-        + ("return_cloth",)
+        + ("bring_back_cloth", "release_cloth")
     )
     max_steps = 1500
     tracked_bodies = ("cloth",) + STAINS
@@ -92,18 +96,21 @@ class WipeTable(Task):
         }
 
     def init_memory(self, layout, xp=np) -> dict:
-        return {"wiped": xp.zeros(NUM_STAINS, dtype=bool)}
+        return {"wiped": xp.zeros(NUM_STAINS, dtype=bool), "away": xp.asarray(False)}
 
     def update_memory(self, memory, view, layout, xp=np) -> dict:
         cloth = view["body_pos"]["cloth"]
-        rest_z = layout["aux"]["cloth_start"][2]
-        wiping = xp.logical_and(
-            held_by(view, cloth, HOLD_RADIUS, xp), cloth[2] < rest_z + ON_TABLE_TOL
-        )
+        start = layout["aux"]["cloth_start"]
+        held = held_by(view, cloth, HOLD_RADIUS, xp)
+        wiping = xp.logical_and(held, cloth[2] < start[2] + ON_TABLE_TOL)
         over = xp.stack(
             [xp.linalg.norm(cloth[:2] - layout["mocap"][s][:2]) < WIPE_RADIUS for s in STAINS]
         )
-        return {"wiped": xp.logical_or(memory["wiped"], xp.logical_and(over, wiping))}
+        away = xp.logical_and(held, xp.linalg.norm(cloth[:2] - start[:2]) > AWAY_DISTANCE)
+        return {
+            "wiped": xp.logical_or(memory["wiped"], xp.logical_and(over, wiping)),
+            "away": xp.logical_or(memory["away"], away),
+        }
 
     def mocap_pos(self, memory, layout, xp=np) -> dict:
         out = {}
@@ -119,6 +126,9 @@ class WipeTable(Task):
         lifted = cloth[2] > start[2] + LIFT_HEIGHT
         home = xp.linalg.norm(cloth[:2] - start[:2]) < RETURN_RADIUS
         resting = cloth[2] < start[2] + ON_TABLE_TOL
-        free = xp.logical_not(held_by(view, cloth, HOLD_RADIUS, xp))
-        returned = xp.logical_and(xp.logical_and(home, resting), free)
-        return [lifted] + [memory["wiped"][i] for i in range(NUM_STAINS)] + [returned]
+        held = held_by(view, cloth, HOLD_RADIUS, xp)
+        back = xp.logical_and(xp.logical_and(memory["away"], home), held)
+        released = xp.logical_and(xp.logical_and(home, resting), xp.logical_not(held))
+        released = xp.logical_and(memory["away"], released)
+        wiped = [memory["wiped"][i] for i in range(NUM_STAINS)]
+        return [lifted] + wiped + [back, released]
