@@ -293,3 +293,26 @@ def seam_band_mask(
     _check_fisheye(fov, blend_width)
     w0 = _lens0_weight(erp_rays(out_h, out_w, xp), blend_width, xp)
     return (w0 > 0.0) & (w0 < 1.0)
+
+
+def dual_fisheye_nearest(
+    size: int, out_h: int, out_w: int, fov=DEFAULT_FISHEYE_FOV, blend_width=DEFAULT_BLEND_WIDTH
+):
+    """Nearest-pixel version of :func:`dual_fisheye_to_erp`, for values that must not be
+    blended (class ids, depth across edges): for each ERP pixel the lens of larger blend weight
+    and its nearest pixel there.
+
+    Returns (lens [out_h, out_w] int32, row [out_h, out_w] int32, col [out_h, out_w] int32);
+    index a [2, S, S, ...] fisheye pair as ``fisheye[lens, row, col]``.
+    """
+    _check_fisheye(fov, blend_width)
+    dirs = erp_rays(out_h, out_w, np)
+    lens = np.where(_lens0_weight(dirs, blend_width, np) >= 0.5, 0, 1).astype(np.int32)
+    rows, cols = [], []
+    for k in (0, 1):
+        u, v = _fisheye_pixels(_lens_frame(dirs, k), size, fov, np)
+        cols.append(np.clip(np.round(u), 0, size - 1).astype(np.int32))
+        rows.append(np.clip(np.round(v), 0, size - 1).astype(np.int32))
+    row = np.where(lens == 0, rows[0], rows[1])
+    col = np.where(lens == 0, cols[0], cols[1])
+    return lens, row, col

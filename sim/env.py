@@ -50,10 +50,16 @@ from panovla_jax import embodiment
 from panovla_jax.robot import mjcf as robot_mjcf
 from panovla_jax.teleop import base_modes
 from sim import scene
-from sim.render import CameraSpec, Renderer
+from sim.render import (
+    DEFAULT_FISHEYE_FOV_DEG,
+    PANO_SOURCES,
+    CameraSpec,
+    FisheyePano,
+    Renderer,
+    fisheye_size_for,
+)
 from sim.tasks import get_task
 from sim.tasks.base import SceneIndex, Task, build_model, layout_structure
-
 
 # The simulated base's mode switching: the real base's rule and defaults (no cost filter, which
 # needs state the pure step does not carry).
@@ -240,6 +246,8 @@ class Env:
       pano_height: ERP panorama height H (the panorama is [H, 2H]).
       local_cameras: which local cameras to render.
       in_order_stages: credit a stage only once all earlier ones are (default: independently).
+      pano_source: "direct" (ray-cast ERP) or "fisheye" (the robot's dual-fisheye path, see
+        :func:`make_renderer`).
     """
 
     def __init__(
@@ -254,6 +262,7 @@ class Env:
         pano_height: int = 128,
         local_cameras: Sequence[str] = embodiment.LOCAL_CAMERAS,
         in_order_stages: bool = False,
+        pano_source: str = "direct",
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -270,7 +279,12 @@ class Env:
         self.renderer = None
         if render:
             self.renderer = make_renderer(
-                self.mj_model, self.sim.geom_class, image_size, pano_height, local_cameras
+                self.mj_model,
+                self.sim.geom_class,
+                image_size,
+                pano_height,
+                local_cameras,
+                pano_source=pano_source,
             )
 
     @property
@@ -360,16 +374,58 @@ class Env:
         )
 
 
-def make_renderer(mj_model, geom_class, image_size, pano_height, local_cameras):
-    """The ray-cast renderer of the local views (pinhole) and the ERP panorama."""
+FISHEYE_CAMERA = f"{embodiment.PANO_CAMERA}_fisheye"  # output key of the raw fisheye pair
+
+
+def make_renderer(
+    mj_model,
+    geom_class,
+    image_size,
+    pano_height,
+    local_cameras,
+    *,
+    pano_source: str = "direct",
+    fisheye_size: int | None = None,
+    fisheye_fov_deg: float = DEFAULT_FISHEYE_FOV_DEG,
+    keep_fisheye: bool = False,
+):
+    """The ray-cast renderer of the local views (pinhole) and the ERP panorama.
+
+    ``pano_source``: "direct" ray-casts the ERP; "fisheye" renders the robot's dual-fisheye
+    pair (lens side ``fisheye_size``, default ``render.fisheye_size_for(pano_height)``; each
+    lens ``fisheye_fov_deg``) and stitches the ERP with ``spherical.dual_fisheye_to_erp``
+    (:class:`sim.render.FisheyePano`); ``keep_fisheye`` also returns the raw pair under
+    :data:`FISHEYE_CAMERA`. Either way the result has the same ERP entry.
+    """
+    if pano_source not in PANO_SOURCES:
+        raise ValueError(f"pano_source must be one of {PANO_SOURCES}, got {pano_source!r}")
     cams = [
         CameraSpec(name, kind="pinhole", height=image_size, width=image_size)
         for name in local_cameras
     ]
+    pano = embodiment.PANO_CAMERA
+    if pano_source == "direct":
+        cams.append(CameraSpec(pano, kind="erp", height=pano_height, width=2 * pano_height))
+        return Renderer(mj_model, cams, geom_class=geom_class)
+    size = fisheye_size or fisheye_size_for(pano_height, fisheye_fov_deg)
     cams.append(
-        CameraSpec(embodiment.PANO_CAMERA, kind="erp", height=pano_height, width=2 * pano_height)
+        CameraSpec(
+            FISHEYE_CAMERA,
+            kind="dual_fisheye",
+            height=size,
+            width=size,
+            fovy=fisheye_fov_deg,
+            frame=pano,
+        )  # fmt: skip
     )
-    return Renderer(mj_model, cams, geom_class=geom_class)
+    return FisheyePano(
+        Renderer(mj_model, cams, geom_class=geom_class),
+        pano_name=pano,
+        fisheye_name=FISHEYE_CAMERA,
+        pano_height=pano_height,
+        fov_deg=fisheye_fov_deg,
+        keep_fisheye=keep_fisheye,
+    )
 
 
 class MujocoEnv:

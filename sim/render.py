@@ -32,6 +32,16 @@ Camera kinds and frames:
   come from ``panovla_jax.spherical`` (``erp_rays``, ``dual_fisheye_rays``); for dual fisheye
   ``fovy`` is each lens's field of view in degrees (default 200).
 
+The robot's camera path: on the robot the panorama comes from a dual-fisheye camera through
+``spherical.dual_fisheye_to_erp``. :class:`FisheyePano` reproduces it: the top rig is rendered
+as two equidistant fisheye lenses (r = f·θ, image circle radius S/2 at θ = fov/2; fov 200° by
+default, so the lenses overlap 10° each side of the seam plane; lens 0 forward, lens 1
+backward), and the ERP rgb is their reprojection with the seam blend, exactly the robot's
+function. Depth and segmentation take the nearest pixel of the lens of larger weight (ids and
+depth edges must not be blended). S defaults to matching the ERP's angular resolution:
+S = ceil(H · fov / π). Outside the seam band the stitched rgb agrees with the direct ERP to
+within the resampling blur (``tests/test_sim_render.py`` states the PSNR it holds).
+
 Einsum letters: p pixels (rays), g geoms, i/j 3-D components.
 """
 
@@ -517,3 +527,72 @@ def _local_normal(p, gtype, size):
         normal = jnp.where((gtype == gt)[:, None], n, normal)
     norm = jnp.linalg.norm(normal, axis=-1, keepdims=True)
     return normal / jnp.maximum(norm, 1e-12)
+
+
+PANO_SOURCES = ("direct", "fisheye")  # how the ERP panorama is made (see FisheyePano)
+
+
+def fisheye_size_for(pano_height: int, fov_deg: float = DEFAULT_FISHEYE_FOV_DEG) -> int:
+    """Lens image side S whose angular resolution (fov / S) matches an ERP of height H (π / H)."""
+    return int(math.ceil(pano_height * fov_deg / 180.0))
+
+
+class FisheyePano:
+    """A renderer whose panorama goes through the robot's dual-fisheye path.
+
+    Wraps a :class:`Renderer` that renders ``fisheye_name`` (kind dual_fisheye, frame = the
+    panorama rig) in place of the ERP camera; :meth:`render` returns the same dict as a direct
+    renderer (``pano_name`` → ERP {"rgb" [H, 2H, 3] uint8, "depth" [H, 2H], "seg" [H, 2H]}), plus
+    the raw pair under ``fisheye_name`` ({"rgb" [2, S, S, 3], ...}) when ``keep_fisheye``.
+    """
+
+    def __init__(
+        self,
+        renderer: Renderer,
+        *,
+        pano_name: str,
+        fisheye_name: str,
+        pano_height: int,
+        fov_deg: float = DEFAULT_FISHEYE_FOV_DEG,
+        keep_fisheye: bool = False,
+    ):
+        self.renderer = renderer
+        self.pano_name, self.fisheye_name = pano_name, fisheye_name
+        self.pano_height, self.pano_width = int(pano_height), 2 * int(pano_height)
+        self.fov = math.radians(fov_deg)
+        self.keep_fisheye = bool(keep_fisheye)
+        spec = next((c for c in renderer.cameras if c.name == fisheye_name), None)
+        if spec is None or spec.kind != "dual_fisheye":
+            raise ValueError(f"renderer has no dual_fisheye camera named {fisheye_name!r}")
+        self.size = spec.height
+        lens, row, col = spherical.dual_fisheye_nearest(
+            self.size, self.pano_height, self.pano_width, self.fov
+        )
+        self._nearest = (jnp.asarray(lens), jnp.asarray(row), jnp.asarray(col))
+
+    @property
+    def cameras(self) -> tuple[CameraSpec, ...]:
+        return self.renderer.cameras
+
+    def stitch(self, fisheye: dict) -> dict:
+        """ERP {"rgb", "depth", "seg"} of one rendered fisheye pair {"rgb" [2, S, S, 3], ...}."""
+        rgb = spherical.dual_fisheye_to_erp(
+            fisheye["rgb"], self.pano_height, self.pano_width, self.fov, xp=jnp
+        )
+        lens, row, col = self._nearest
+        return {
+            "rgb": jnp.clip(jnp.round(rgb), 0, 255).astype(jnp.uint8),
+            "depth": fisheye["depth"][lens, row, col],
+            "seg": fisheye["seg"][lens, row, col],
+        }
+
+    def render(self, data) -> dict[str, dict[str, jax.Array]]:
+        """As :meth:`Renderer.render`, the panorama stitched from the fisheye pair. Jittable."""
+        out = dict(self.renderer.render(data))
+        fisheye = out[self.fisheye_name] if self.keep_fisheye else out.pop(self.fisheye_name)
+        out[self.pano_name] = self.stitch(fisheye)
+        return out
+
+    def render_batch(self, data) -> dict[str, dict[str, jax.Array]]:
+        """:meth:`render` vmapped over a leading env axis of batched MJX data (jit it outside)."""
+        return jax.vmap(self.render)(data)

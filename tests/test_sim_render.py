@@ -359,3 +359,34 @@ def test_bad_inputs_are_reported():
     spec.worldbody.add_camera(name="c")
     with pytest.raises(ValueError, match="blob"):
         Renderer(spec.compile(), [CameraSpec("c", "pinhole", 4, 4)])
+
+
+def test_fisheye_pano_source_agrees_with_the_direct_erp_away_from_the_seam():
+    """The robot's camera path in a task scene: two equidistant 200° fisheye lenses rendered,
+    stitched by spherical.dual_fisheye_to_erp. Outside the seam band the stitched rgb has a
+    PSNR of at least 24 dB against the direct ERP (measured 31.0 dB at H = 48, 34.8 dB at H = 128:
+    the difference is resampling blur at edges) and >= 95% of the pixels carry the same class
+    (measured 98.2%)."""
+    from sim.env import FISHEYE_CAMERA, MujocoEnv, make_renderer
+
+    env = MujocoEnv("move_pen")
+    env.reset(2)
+    h = 48
+    args = (env.model, env.sim.geom_class, 8, h, ("front",))
+    direct = make_renderer(*args)
+    stitched = make_renderer(*args, pano_source="fisheye", keep_fisheye=True)
+    assert stitched.size == math.ceil(h * 200 / 180)
+    data = mjx.put_data(env.model, env.data)
+    a = jax.tree.map(np.asarray, jax.jit(direct.render)(data))[E.PANO_CAMERA]
+    out = jax.tree.map(np.asarray, jax.jit(stitched.render)(data))
+    b = out[E.PANO_CAMERA]
+    assert out[FISHEYE_CAMERA]["rgb"].shape == (2, stitched.size, stitched.size, 3)
+    for key in ("rgb", "depth", "seg"):
+        assert b[key].shape == a[key].shape and b[key].dtype == a[key].dtype, key
+    outside = ~spherical.seam_band_mask(h, 2 * h)
+    err = (b["rgb"].astype(np.float64) - a["rgb"])[outside]
+    psnr = 10 * np.log10(255.0**2 / np.mean(err**2))
+    assert psnr >= 24.0, psnr
+    assert (b["seg"] == a["seg"])[outside].mean() >= 0.95
+    with pytest.raises(ValueError, match="pano_source"):
+        make_renderer(*args, pano_source="cubemap")
