@@ -162,3 +162,35 @@ def evaluate_by_group(
         out[g] = evaluate(completed[sel], stage_names, None if app is None else app[sel])
     out["all"] = evaluate(completed, stage_names, app)
     return out
+
+
+PROTOCOLS = ("paper", "wide")  # evaluation protocols (see trial_plan)
+PAPER_TRIALS_PER_TASK = 15  # the paper: 15 trials per task
+WIDE_TRIALS_PER_CELL = 100  # ours: enough per (task, setting) cell for usable Wilson intervals
+
+
+def trial_plan(settings: Sequence[str], protocol: str = "paper", trials: int | None = None):
+    """How many trials each spatial setting of one task gets under an evaluation protocol.
+
+    ``paper``: ``trials`` (default 15) per TASK, spread over its settings as evenly as possible
+    (the first ``trials mod len(settings)`` settings get one more), as the paper runs them.
+    ``wide``: ``trials`` (default 100, at least 100) per (task, setting) cell, for intervals.
+    Returns {setting: count} in the order of ``settings``.
+    """
+    settings = list(settings)
+    if not settings:
+        raise ValueError("a task needs at least one spatial setting")
+    if protocol == "paper":
+        n = PAPER_TRIALS_PER_TASK if trials is None else int(trials)
+        if n < 1:
+            raise ValueError(f"protocol 'paper' needs at least 1 trial per task, got {n}")
+        base, extra = divmod(n, len(settings))
+        return {s: base + (i < extra) for i, s in enumerate(settings)}
+    if protocol == "wide":
+        n = WIDE_TRIALS_PER_CELL if trials is None else int(trials)
+        if n < WIDE_TRIALS_PER_CELL:
+            raise ValueError(
+                f"protocol 'wide' runs at least {WIDE_TRIALS_PER_CELL} trials per setting, got {n}"
+            )
+        return {s: n for s in settings}
+    raise ValueError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")

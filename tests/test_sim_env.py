@@ -75,12 +75,59 @@ def test_base_command_is_in_the_robot_frame_and_state_in_the_start_frame():
     np.testing.assert_allclose(
         moved / np.linalg.norm(moved), [np.cos(yaw0), np.sin(yaw0)], atol=0.02
     )
-    a[ACT.base] = (0.0, -0.5, 1.0)  # rightward while turning left
+    # Rightward while turning left: no mode executes both; crab (cheapest) drops the turn.
+    a[ACT.base] = (0.0, -0.5, 1.0)
     obs = env.reset(4)
     for _ in range(10):
         obs = env.step(a)
     x, y, th = obs["state"][embodiment.STATE.base]
-    assert y < -0.1 and 0.3 < th < 0.42
+    assert y < -0.1 and abs(th) < 0.01
+    assert env.info["base_mode"] == "crab"
+    np.testing.assert_allclose(env.info["base_twist"], (0.0, -0.5, 0.0), atol=1e-3)
+
+
+MODE_ZERO = {"spin": (0, 1), "crab": (2,), "ackermann": (1,)}  # components a mode cannot move
+
+
+def test_base_executes_only_what_the_selected_mode_can():
+    """Property over random commanded twists (plain MuJoCo): the executed twist has the zero
+    components of the reported mode, the base moves by it (not by the command), and a new
+    mode is taken only after the dwell."""
+    from panovla_jax.robot import wheels
+    from sim.env import BASE_MODES
+
+    env = MujocoEnv("move_pen")
+    obs = env.reset(0)
+    rng = np.random.default_rng(0)
+    dwell_steps = round(BASE_MODES.dwell / embodiment.CONTROL_DT)
+    seen, last_switch, prev = set(), -100, None
+    turned = executed = commanded = 0.0
+    for t in range(120):
+        a = hold_action(obs["state"])
+        if t % 3 == 0:  # a fresh random command every 3 steps: the dwell must hold modes
+            cmd = rng.normal(0.0, [0.4, 0.4, 1.0]) * rng.choice([0.0, 1.0], 3, p=[0.3, 0.7])
+        a[ACT.base] = cmd
+        preview = env.preview_base(a[ACT.base])
+        before = env.data.qpos[env.index.base_qpos].copy()
+        obs = env.step(a)
+        info = env.info
+        mode, twist = info["base_mode"], info["base_twist"]
+        seen.add(mode)
+        np.testing.assert_array_equal(twist, preview)
+        for i in MODE_ZERO[mode]:
+            assert twist[i] == 0.0, (mode, twist)
+        if mode == "ackermann":
+            assert abs(twist[2]) <= abs(twist[0]) / wheels.ACKERMANN_MIN_RADIUS + 1e-5
+        if info["mode_switched"]:
+            assert t - last_switch >= dwell_steps, (t, last_switch)
+            last_switch = t
+        # The base turns by the executed yaw rate, not the commanded one (servo lag aside).
+        turned += env.data.qpos[env.index.base_qpos[2]] - before[2]
+        executed += twist[2] * embodiment.CONTROL_DT
+        commanded += np.clip(cmd[2], -4.8, 4.8) * embodiment.CONTROL_DT
+        prev = mode
+    assert seen == {"spin", "crab", "ackermann"} and prev is not None
+    assert abs(turned - executed) < 0.1 < abs(turned - commanded), (turned, executed, commanded)
 
 
 def test_actions_are_clipped_and_grippers_binarised():

@@ -97,3 +97,17 @@ def test_bad_input_is_named():
         evaluate(np.zeros((1, 3), bool), STAGES, np.zeros((1, 3), bool))
     with pytest.raises(ValueError, match="at least one trial"):
         evaluate(np.zeros((0, 3), bool), STAGES)
+
+
+def test_trial_plan_protocols():
+    from sim.metrics import trial_plan
+
+    assert trial_plan(("front", "left", "right")) == {"front": 5, "left": 5, "right": 5}
+    assert trial_plan(("left", "right")) == {"left": 8, "right": 7}
+    assert trial_plan(("long_table",)) == {"long_table": 15}
+    assert sum(trial_plan(("a", "b", "c", "d"), "paper", 15).values()) == 15
+    assert trial_plan(("left", "right"), "wide") == {"left": 100, "right": 100}
+    with pytest.raises(ValueError, match="at least 100"):
+        trial_plan(("left",), "wide", 30)
+    with pytest.raises(ValueError, match="unknown protocol"):
+        trial_plan(("left",), "narrow")

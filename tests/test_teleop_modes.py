@@ -140,3 +140,35 @@ def test_stillness_keeps_the_mode_and_commands_zero():
     assert cmd.mode is BaseMode.CRAB
     np.testing.assert_array_equal(cmd.twist, 0.0)
     assert sel.hold().twist.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_base_step_numpy_and_jax_agree_and_keep_mode_zeros():
+    """Property over random twists: the pure step (the envs' implementation) executes only the
+    selected mode's components, and numpy and jax.numpy (what MJX traces) agree."""
+    import jax.numpy as jnp
+
+    from panovla_jax.teleop.base_modes import FRESH, MODE_INDEX, MODE_ORDER, base_step
+
+    rng = np.random.default_rng(3)
+    n = 500
+    desired = rng.normal(0.0, [0.6, 0.6, 1.5], size=(n, 3)) * rng.choice([0, 1], (n, 3))
+    mode = rng.integers(0, 3, n)
+    elapsed = rng.choice([0.0, 0.1, 0.3, FRESH], n)
+    cfg = ModeConfig()
+    got_np = base_step(mode, elapsed, desired.astype(np.float32), cfg)
+    got_j = base_step(jnp.asarray(mode), jnp.asarray(elapsed), jnp.asarray(desired), cfg, jnp)
+    for a, b in zip(got_np, got_j):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6)
+    new_mode, restart, twist, switched = got_np
+    zero = {BaseMode.SPIN: (0, 1), BaseMode.CRAB: (2,), BaseMode.ACKERMANN: (1,)}
+    for i in range(n):
+        for c in zero[MODE_ORDER[new_mode[i]]]:
+            assert twist[i, c] == 0.0
+    # Within the dwell nothing switches; a switch always restarts the dwell.
+    assert not np.any(switched & (elapsed < cfg.dwell))
+    assert np.all(restart[switched])
+    # The selector (teleop) makes the same choice as the pure step for one cycle.
+    for i in range(50):
+        sel = ModeSelector(ModeConfig(initial_mode=MODE_ORDER[mode[i]]))
+        cmd = sel.step(desired[i], 0.0)
+        assert MODE_INDEX[cmd.mode] == base_step(mode[i], FRESH, desired[i], cfg)[0]

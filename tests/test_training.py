@@ -182,3 +182,22 @@ def test_one_step_on_a_data_fsdp_mesh_of_8_cpu_devices_matches_one_device():
     assert out["mesh"]["sharded"] > 0, "FSDP should shard some parameters"
     np.testing.assert_allclose(out["mesh"]["loss"], out["one"]["loss"], rtol=1e-5)
     np.testing.assert_allclose(out["mesh"]["params"], out["one"]["params"], atol=1e-5)
+
+
+def test_frozen_groups_without_weights_stop_with_the_override_to_pass():
+    import dataclasses as dc
+
+    from panovla_jax.models.panovla import ModelConfig
+    from panovla_jax.training.config import TrainConfig
+
+    cfg = TrainConfig(name="full", model=ModelConfig(method="panovla"))
+    with pytest.raises(ValueError, match=r"pretrained=PATH.*pano_encoder=PATH"):
+        cfg.check_frozen_sources()
+    with pytest.raises(ValueError, match=r"freezes pano_encoder .*pano_encoder=PATH"):
+        dc.replace(cfg, pretrained="pi05_base").check_frozen_sources()
+    dc.replace(cfg, pretrained="p", pano_encoder="e").check_frozen_sources()
+    dc.replace(cfg, allow_random_frozen=True).check_frozen_sources()
+    dc.replace(cfg, frozen=()).check_frozen_sources()
+    # Methods without a panorama encoder only need the LM's weights.
+    pi05 = TrainConfig(name="pi05", model=ModelConfig(method="pi05"), pretrained="p")
+    pi05.check_frozen_sources()
