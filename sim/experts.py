@@ -564,3 +564,37 @@ def run_episode(
             frames=frames,
         )
     return out
+
+
+def expert_sweep(task: str, episodes_per_setting: int, *, seed: int = 50_000, ik=None) -> dict:
+    """Roll the task's expert out ``episodes_per_setting`` times in each spatial setting.
+
+    Episode i of setting s starts from ``fold_in(key(seed + 100·task index + s), i)`` (task
+    index in ``sim.tasks.TASKS``), so figures are reproducible. Returns {setting: {"success"
+    int, "episodes" int, "steps" [e] int, "switches" [e] int, "stage_rate" [k] float,
+    "mode_steps" [3] int (moving steps per mode, ``base_modes.MODE_ORDER``)}}.
+    """
+    import jax
+
+    from sim.tasks import TASKS
+
+    if episodes_per_setting < 1:
+        raise ValueError(f"episodes_per_setting must be >= 1, got {episodes_per_setting}")
+    env = MujocoEnv(task)
+    expert = make_expert(env, ik)
+    out = {}
+    for si, setting in enumerate(env.task.settings):
+        base = jax.random.key(seed + 100 * list(TASKS).index(task) + si)
+        rows = [
+            run_episode(env, expert, jax.random.fold_in(base, i), setting=setting)
+            for i in range(episodes_per_setting)
+        ]
+        out[setting] = {
+            "success": sum(int(r["success"]) for r in rows),
+            "episodes": len(rows),
+            "steps": np.array([r["steps"] for r in rows]),
+            "switches": np.array([int(np.sum(r["modes"][1:] != r["modes"][:-1])) for r in rows]),
+            "stage_rate": np.mean([r["stages"] for r in rows], axis=0),
+            "mode_steps": sum(np.bincount(r["modes"][r["moving"]], minlength=3) for r in rows),
+        }
+    return out

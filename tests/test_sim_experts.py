@@ -127,3 +127,17 @@ def test_collect_writes_annotated_episodes(tmp_path, capsys):
 
     with pytest.raises(SystemExit):
         collect.main(["--task", "fold_laundry", "--episodes", "1", "--out", str(out)])
+
+
+def test_expert_sweep_reports_success_and_mode_usage():
+    """The sweep behind BENCHMARKS' expert table: every setting, executable modes only."""
+    from sim.experts import expert_sweep
+
+    out = expert_sweep("move_pen", 1, ik=_ik())
+    assert set(out) == set(get_task("move_pen").settings)
+    for row in out.values():
+        assert row["success"] == 1 and row["episodes"] == 1
+        assert row["stage_rate"].tolist() == [1.0, 1.0, 1.0]
+        # The expert spins to face the table, then crabs: both modes carry the base.
+        assert row["mode_steps"][1] > 0 and row["mode_steps"][2] > 0
+        assert row["switches"][0] >= 1
