@@ -384,3 +384,26 @@ def remap_dual_fisheye(images, maps, xp=np):
     samples = [_bilinear(_as_float(images[k], xp), u[k], v[k], wrap_u=False, xp=xp) for k in (0, 1)]
     w0 = w0[..., None]
     return w0 * samples[0] + (1.0 - w0) * samples[1]
+
+
+def dual_fisheye_nearest(
+    size: int, out_h: int, out_w: int, fov=DEFAULT_FISHEYE_FOV, blend_width=DEFAULT_BLEND_WIDTH
+):
+    """Nearest-pixel version of :func:`dual_fisheye_to_erp`, for values that must not be
+    blended (class ids, depth across edges): for each ERP pixel the lens of larger blend weight
+    and its nearest pixel there.
+
+    Returns (lens [out_h, out_w] int32, row [out_h, out_w] int32, col [out_h, out_w] int32);
+    index a [2, S, S, ...] fisheye pair as ``fisheye[lens, row, col]``.
+    """
+    _check_fisheye(fov, blend_width)
+    dirs = erp_rays(out_h, out_w, np)
+    lens = np.where(_lens0_weight(dirs, blend_width, np) >= 0.5, 0, 1).astype(np.int32)
+    rows, cols = [], []
+    for k in (0, 1):
+        u, v = _fisheye_pixels(_lens_frame(dirs, k), size, fov, np)
+        cols.append(np.clip(np.round(u), 0, size - 1).astype(np.int32))
+        rows.append(np.clip(np.round(v), 0, size - 1).astype(np.int32))
+    row = np.where(lens == 0, rows[0], rows[1])
+    col = np.where(lens == 0, cols[0], cols[1])
+    return lens, row, col
