@@ -550,6 +550,8 @@ class MujocoEnv:
         self.stages = np.zeros(0, bool)
         self.stage_frames = np.zeros(0, np.int64)
         self.t = 0
+        self._mode, self._mode_since = INITIAL_MODE, -1
+        self._set_info(np.zeros(3), False)
         return self.obs()
 
     def step(self, action) -> dict:
