@@ -63,6 +63,70 @@ def _debug(method: str, name: str | None = None) -> TrainConfig:
     )
 
 
+# The CPU recipe (experiments/RESULTS.md): the tiny geometry with a wider action expert, the
+# 32-step chunk, room for the whole prompt (~110 tokens with the 17 state bins) and a continuous
+# state token (a VLM trained from scratch has no ordinal sense of the 256 bin tokens).
+CPU_MODEL = dataclasses.replace(
+    TINY_MODEL,
+    action_expert_variant="mini_action",
+    action_horizon=32,
+    max_token_len=128,
+    state_token=True,
+)
+
+# The `small` tier (≈ 6-9 M parameters): minutes on one GPU, the reduced-size closed-loop runs.
+SMALL_MODEL = ModelConfig(
+    vlm_variant="small_vlm",
+    action_expert_variant="small_action",
+    pano_expert_variant="small_pano",
+    siglip_variant="mini/8",
+    pano_encoder_variant="small",
+    vocab_size=512,
+    action_horizon=32,
+    max_token_len=128,
+    image_size=(56, 56),
+    pano_size=(64, 128),
+    pano_token_grid=(4, 8),
+    adapter_hidden=256,
+    dtype="float32",
+    remat=False,
+    state_token=True,
+)
+
+
+def _cpu(method: str, task: str | None = None) -> TrainConfig:
+    """Trains on a 2-core CPU in under an hour; no pretrained weights exist at this size, so
+    everything trains (nothing frozen) from scratch."""
+    return TrainConfig(
+        name=f"cpu_{method}" if task is None else f"cpu_{method}_{task}",
+        model=dataclasses.replace(CPU_MODEL, method=method),
+        data=DataConfig(dataset=f"data/{task}" if task else "", num_workers=0, augment=False),
+        optimizer=OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=12_000),
+        batch_size_per_device=32,
+        num_train_steps=12_000,
+        save_every=4_000,
+        log_every=500,
+        frozen=(),
+        frozen_dtype="",
+    )
+
+
+def _small(method: str, task: str | None = None) -> TrainConfig:
+    """The `small` tier on one GPU, trained from scratch (no pretrained weights at this size)."""
+    return TrainConfig(
+        name=f"small_{method}" if task is None else f"small_{method}_{task}",
+        model=dataclasses.replace(SMALL_MODEL, method=method),
+        data=DataConfig(dataset=f"data/{task}" if task else "", num_workers=4, augment=False),
+        optimizer=OptimizerConfig(peak_lr=5e-4, warmup_steps=300, decay_steps=8_000),
+        batch_size_per_device=64,
+        num_train_steps=8_000,
+        save_every=4_000,
+        log_every=500,
+        frozen=(),
+        frozen_dtype="",
+    )
+
+
 def _full(
     method: str, task: str | None = None, pano_size: str = "100m", name: str | None = None
 ) -> TrainConfig:
@@ -79,8 +143,12 @@ def _build_registry() -> dict[str, typing.Callable[[], TrainConfig]]:
     for m in METHODS:
         reg[f"debug_{m}"] = lambda m=m: _debug(m)
         reg[m] = lambda m=m: _full(m)
+        reg[f"cpu_{m}"] = lambda m=m: _cpu(m)
+        reg[f"small_{m}"] = lambda m=m: _small(m)
         for t in TASKS:
             reg[f"{m}_{t}"] = lambda m=m, t=t: _full(m, t)
+            reg[f"cpu_{m}_{t}"] = lambda m=m, t=t: _cpu(m, t)
+            reg[f"small_{m}_{t}"] = lambda m=m, t=t: _small(m, t)
     for m in ("panovla", "panovla_siglip"):
         for size in PANO_EXPERT_SIZES:
             for t in TASKS:

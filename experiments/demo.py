@@ -18,25 +18,10 @@ import sys
 import time
 from pathlib import Path
 
-from data_pipeline import Dataset, stats
+from data_pipeline import prompt_vocab, stats
 from experiments import collect, evaluate, train
-from panovla_jax import embodiment
-from panovla_jax.models import tokenizer as tok
 
 TASK = "move_pen"
-
-
-def build_tokenizer(dataset: Path) -> Path:
-    """A tiny SentencePiece model over the dataset's prompts (stands in for PaliGemma's)."""
-    ds = Dataset(dataset)
-    instructions = sorted({e["instruction"] for e in ds.episodes})
-    sentences = []
-    for text in instructions:
-        for k in range(0, 256, 5):
-            bins = [(k + 7 * i) % 256 for i in range(embodiment.STATE_DIM)]
-            sentences.append(tok.format_prompt(text, bins))
-    model = tok.train_tiny_sentencepiece(dataset / "tokenizer", sentences, vocab_size=320)
-    return Path(model)
 
 
 def main(argv=None) -> int:
@@ -71,7 +56,7 @@ def main(argv=None) -> int:
     if rc:
         return rc
     print("== 2/4 tokenizer and norm stats", flush=True)
-    build_tokenizer(data)
+    prompt_vocab.build(data)
     stats.main([str(data)])
     print(f"== 3/4 train the tiny PanoVLA for {args.steps} steps", flush=True)
     rc = train.main(
