@@ -40,7 +40,8 @@ for m in $METHODS; do
   step "train small_${cfg}_move_pen ($m) for $STEPS steps"
   $PY -m experiments.train --config "small_${cfg}_move_pen" --no-progress "data.dataset=$D/data" \
     "num_train_steps=$STEPS" "optimizer.decay_steps=$STEPS" "save_every=$STEPS" \
-    "checkpoint_dir=$D/$m" overwrite=true "${extra[@]}" || { step "train $m failed"; continue; }
+    "checkpoint_dir=$D/$m" "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" \
+    || { step "train $m failed"; continue; }
   step "closed loop $m: $TRIALS trials per setting"
   $PY -m experiments.evaluate --checkpoint "$D/$m" --task move_pen --trials "$TRIALS" \
     --envs "$TRIALS" --backend twin --video-envs 0 --out "$D/eval_$m" || step "eval $m failed"
