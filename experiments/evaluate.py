@@ -15,7 +15,11 @@
 plain-MuJoCo twins in lockstep with batched cameras (`sim.twin_rollout`; the CPU path: MJX
 compiles for minutes per batch shape on a CPU); `auto` picks twin on a CPU, mjx elsewhere.
 
-For every checkpoint × task × spatial setting, N trials run as batches of `--envs` parallel
+Trials: `--protocol paper` (the default) runs 15 trials per TASK spread over its spatial
+settings as evenly as possible, as the paper does; `--protocol wide` runs at least 100 per
+(task, setting) for tight intervals; `--trials N` runs N per setting (protocol "custom").
+The table names the protocol. For every checkpoint × task × spatial setting, the trials run
+as batches of `--envs` parallel
 envs: the policy sees the three local views, the ERP panorama and the state, predicts a
 32-step chunk, the envs execute `--steps-per-chunk` of it (relative actions made absolute by
 the policy's output transform), repeat until the episode ends. Writes `results.json`,
@@ -102,7 +106,7 @@ def evaluate_policy(
     label: str,
     task: str,
     *,
-    trials: int,
+    trials: int | dict[str, int],
     settings: list[str],
     envs: int,
     steps_per_chunk: int,
@@ -121,10 +125,11 @@ def evaluate_policy(
     completed, groups, frames = [], [], []
     timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
     for setting in settings:
-        loop = closed_loop(task, min(envs, trials), setting, max_steps, cfg.image_size[0],
+        n = trials[setting] if isinstance(trials, dict) else trials  # this setting's trials
+        loop = closed_loop(task, min(envs, n), setting, max_steps, cfg.image_size[0],
                            cfg.pano_size[0], backend, privileged)  # fmt: skip
         setting_stages = []
-        batches = -(-trials // loop.num_envs)
+        batches = -(-n // loop.num_envs)
         for b in tqdm(
             range(batches), desc=f"{Path(label).name} {task}/{setting}", disable=not progress
         ):
@@ -138,7 +143,7 @@ def evaluate_policy(
             timing["sim_s"] += res.sim_s
             timing["render_s"] += res.render_s
             timing["env_steps"] += res.steps * loop.num_envs
-        completed.append(np.concatenate(setting_stages)[:trials])
+        completed.append(np.concatenate(setting_stages)[:n])
         groups += [setting] * len(completed[-1])
     # Pooled over every trial of every setting exactly as sim.metrics defines it ("all").
     by_setting = metrics.evaluate_by_group(np.concatenate(completed), stage_names, groups)
@@ -248,17 +253,29 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
 
 def table(results: list[dict]) -> str:
     lines = [
-        "| task | method | checkpoint | trials | SCR | SR (95% CI) |",
-        "|---|---|---|---|---|---|",
+        "| task | method | checkpoint | protocol | trials | SCR | SR (95% CI) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in results:
         o = r["overall"]
         lo, hi = o["sr_ci"]
         lines.append(
-            f"| {r['task']} | {r['method']} | {Path(r['checkpoint']).name} | {o['num_trials']} | "
+            f"| {r['task']} | {r['method']} | {Path(r['checkpoint']).name} | "
+            f"{r.get('protocol', 'custom')} | {o['num_trials']} | "
             f"{100 * o['scr']:.1f}% | {100 * o['sr']:.1f}% ({100 * lo:.0f}–{100 * hi:.0f}%) |"
         )
     return "\n".join(lines)
+
+
+def trial_counts(task: str, settings: list[str], args) -> dict[str, int]:
+    """{setting: trials} of one task: ``--trials`` per setting, else the protocol's plan."""
+    if args.trials is not None:
+        return {s: args.trials for s in settings}
+    return metrics.trial_plan(settings, args.protocol)
+
+
+def protocol_name(args) -> str:
+    return "custom" if args.trials is not None else args.protocol
 
 
 def _settings_for(task_name: str, requested: list[str] | None) -> list[str]:
@@ -296,6 +313,7 @@ def run(args) -> list[dict]:
                 args.replay, task, envs=args.envs, steps_per_chunk=args.steps_per_chunk
             )
             r["wall_s"] = time.time() - t0
+            r["protocol"] = "replay"
             task_results.append(r)
         for label, policy in policies:
             t0 = time.time()
@@ -303,7 +321,7 @@ def run(args) -> list[dict]:
                 policy,
                 label,
                 task,
-                trials=args.trials,
+                trials=trial_counts(task, settings, args),
                 settings=settings,
                 envs=args.envs,
                 steps_per_chunk=args.steps_per_chunk,
@@ -313,6 +331,7 @@ def run(args) -> list[dict]:
                 backend=backend,
             )
             r["wall_s"] = time.time() - t0
+            r["protocol"] = protocol_name(args)
             t = r["timing"]
             busy = t["policy_s"] + t["sim_s"] + t["render_s"]
             t["env_steps_per_s"] = t["env_steps"] / max(busy, 1e-9)
@@ -337,7 +356,11 @@ def main(argv=None) -> int:
     src.add_argument("--replay", metavar="DATASET", help="recorded expert actions as the policy")
     p.add_argument("overrides", nargs="*", help="config field=value overrides (with --config)")
     p.add_argument("--task", nargs="+", required=True, help="one or more tasks (a sweep)")
-    p.add_argument("--trials", type=int, default=15, help="trials per spatial setting")
+    p.add_argument("--trials", type=int, default=None, help="trials per spatial setting (custom)")
+    p.add_argument(
+        "--protocol", choices=metrics.PROTOCOLS, default="paper",
+        help="paper: 15 per task over its settings; wide: >= 100 per setting",
+    )  # fmt: skip
     p.add_argument("--setting", nargs="*", help="spatial settings (default: all of the task)")
     p.add_argument("--envs", type=int, default=16, help="parallel envs per batch")
     p.add_argument("--steps-per-chunk", type=int, default=8)

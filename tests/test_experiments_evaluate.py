@@ -10,7 +10,8 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 import serving_support as support  # noqa: E402
 
-from experiments import evaluate  # noqa: E402
+from data_pipeline import stats  # noqa: E402
+from experiments import collect, evaluate  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def tiny_run(tmp_path_factory):
 def test_evaluate_two_trials_writes_table_json_plot_and_video(tiny_run, tmp_path, capsys):
     out = tmp_path / "eval"
     flags = "--task move_pen --setting left --trials 2 --envs 2 --max-steps 12"
-    flags += " --steps-per-chunk 6 --video-envs 2"
+    flags += " --steps-per-chunk 6 --video-envs 2 --backend mjx"
     rc = evaluate.main(["--checkpoint", str(tiny_run), "--out", str(out), *flags.split()])
     assert rc == 0
     results = json.loads((out / "results.json").read_text())
@@ -42,6 +43,7 @@ def test_evaluate_two_trials_writes_table_json_plot_and_video(tiny_run, tmp_path
     # The episode is 12 control steps: two chunks of 6.
     assert r["timing"]["env_steps"] == 2 * 12
     assert set(r["settings"]) == {"left"}
+    assert r["protocol"] == "custom"
     for name in ("stages_move_pen.png", "rollouts_move_pen.mp4", "results.md"):
         assert (out / name).stat().st_size > 0, name
     table = capsys.readouterr().out
@@ -63,7 +65,7 @@ def test_evaluate_a_config_with_fresh_weights_reports_the_time_split(tmp_path):
     out = tmp_path / "eval"
     # The env batch of the checkpoint test above: its compiled simulator is reused.
     flags = "--task move_pen --setting left --trials 2 --envs 2 --max-steps 12"
-    flags += " --steps-per-chunk 6 --video-envs 0"
+    flags += " --steps-per-chunk 6 --video-envs 0 --backend mjx"
     assert evaluate.main(["--config", "debug", "--out", str(out), *flags.split()]) == 0
     (r,) = json.loads((out / "results.json").read_text())
     assert r["checkpoint"] == "random:debug" and r["method"] == "panovla"
@@ -79,3 +81,33 @@ def test_evaluate_config_errors_are_messages(tmp_path, capsys):
     assert "nope" in capsys.readouterr().err
     assert evaluate.main(["--config", "no_such_config", *argv]) == 2
     assert "no_such_config" in capsys.readouterr().err
+
+
+def test_the_paper_protocol_in_the_twin_spreads_15_trials_over_the_settings(tiny_run, tmp_path):
+    out = tmp_path / "eval"
+    flags = "--task move_pen --envs 5 --max-steps 8 --steps-per-chunk 4 --video-envs 1"
+    rc = evaluate.main(["--checkpoint", str(tiny_run), "--out", str(out), "--backend", "twin",
+                        *flags.split()])  # fmt: skip
+    assert rc == 0
+    (r,) = json.loads((out / "results.json").read_text())
+    assert r["protocol"] == "paper" and r["overall"]["num_trials"] == 15
+    assert {s: v["num_trials"] for s, v in r["settings"].items()} == {
+        "front": 5, "left": 5, "right": 5,
+    }  # fmt: skip
+    assert r["timing"]["env_steps"] == 15 * 8
+    assert "| paper | 15 |" in (out / "results.md").read_text()
+    assert (out / "rollouts_move_pen.mp4").stat().st_size > 0
+
+
+def test_replayed_expert_actions_succeed_through_the_cli(tmp_path):
+    data = tmp_path / "data"
+    argv = ["--task", "move_pen", "--episodes", "3", "--out", str(data), "--image-size", "8",
+            "--pano-height", "8"]  # fmt: skip
+    assert collect.main(argv) == 0
+    assert stats.main([str(data)]) == 0
+    out = tmp_path / "eval"
+    rc = evaluate.main(["--replay", str(data), "--task", "move_pen", "--out", str(out)])
+    assert rc == 0
+    (r,) = json.loads((out / "results.json").read_text())
+    assert r["method"] == "expert replay" and r["protocol"] == "replay"
+    assert r["overall"]["num_trials"] == 3 and r["overall"]["sr"] == 1.0
