@@ -31,6 +31,7 @@ from panovla_jax import embodiment
 from sim.cameras import Cameras, frame_poses
 from sim.env import MujocoEnv
 from sim.experts import ArmIK, make_expert, run_episode
+from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
 
 
@@ -43,6 +44,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="base seed of the reset keys")
     p.add_argument("--image-size", type=int, default=224, help="side of the local views (px)")
     p.add_argument("--pano-height", type=int, default=128, help="ERP height H ([H, 2H])")
+    p.add_argument(
+        "--pano-source", choices=PANO_SOURCES, default="fisheye",
+        help="fisheye: the ERP stitched from the dual-fisheye pair, as on the robot; direct: "
+        "ray-cast ERP",
+    )  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (25 Hz steps)")
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
@@ -66,11 +72,17 @@ def parse_args(argv=None) -> argparse.Namespace:
 class Collector:
     """Runs expert attempts of one task and turns them into schema episodes."""
 
-    def __init__(self, task_name: str, *, image_size: int, pano_height: int, max_steps=None):
+    def __init__(
+        self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
+        pano_source: str = "direct",
+    ):  # fmt: skip
         self.task = get_task(task_name)
         self.env = MujocoEnv(task_name, max_steps=max_steps)
         self.expert = make_expert(self.env, ArmIK())
-        self.cameras = Cameras(self.env.model, self.env.sim.geom_class, image_size, pano_height)
+        self.cameras = Cameras(
+            self.env.model, self.env.sim.geom_class, image_size, pano_height,
+            pano_source=pano_source,
+        )  # fmt: skip
 
     def attempt(self, key, setting: str) -> dict:
         """One expert rollout (``run_episode``'s record, with the poses of every frame)."""
@@ -120,6 +132,7 @@ def main(argv=None) -> int:
         image_size=args.image_size,
         pano_height=args.pano_height,
         max_steps=args.max_steps,
+        pano_source=args.pano_source,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

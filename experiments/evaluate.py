@@ -48,6 +48,7 @@ from data_pipeline.transforms import load_norm_stats
 from experiments import policies
 from sim import metrics
 from sim.env import Env
+from sim.render import PANO_SOURCES
 from sim.rollout import ClosedLoop
 from sim.tasks import get_task
 from sim.twin_rollout import TwinClosedLoop
@@ -87,18 +88,20 @@ def resolve_backend(backend: str) -> str:
 @functools.lru_cache(maxsize=16)
 def closed_loop(task: str, num_envs: int, setting: str | None, max_steps: int | None,
                 image_size: int, pano_height: int, backend: str = "mjx",
-                privileged: bool = False) -> ClosedLoop | TwinClosedLoop:  # fmt: skip
+                privileged: bool = False,
+                pano_source: str = "direct") -> ClosedLoop | TwinClosedLoop:  # fmt: skip
     """One env batch per task, setting, size and backend: a sweep builds (and for MJX compiles)
     the simulator once for all the checkpoints it evaluates, not once per checkpoint."""
     if backend == "twin":
         return TwinClosedLoop(
             task, num_envs=num_envs, setting=setting, max_steps=max_steps,
             image_size=image_size, pano_height=pano_height, privileged=privileged,
+            pano_source=pano_source,
         )  # fmt: skip
     if privileged:
         raise ValueError("a privileged-state policy is evaluated with --backend twin")
     env = Env(task, num_envs=num_envs, setting=setting, max_steps=max_steps)
-    return ClosedLoop(env, image_size=image_size, pano_height=pano_height)
+    return ClosedLoop(env, image_size=image_size, pano_height=pano_height, pano_source=pano_source)
 
 
 def evaluate_policy(
@@ -115,6 +118,7 @@ def evaluate_policy(
     video_envs: int = 0,
     progress: bool = True,
     backend: str = "mjx",
+    pano_source: str = "direct",
 ) -> dict:
     """Every trial of every setting of one task, for one policy (``label`` names it in the
     results: its run directory, or ``random:<config>``)."""
@@ -127,7 +131,7 @@ def evaluate_policy(
     for setting in settings:
         n = trials[setting] if isinstance(trials, dict) else trials  # this setting's trials
         loop = closed_loop(task, min(envs, n), setting, max_steps, cfg.image_size[0],
-                           cfg.pano_size[0], backend, privileged)  # fmt: skip
+                           cfg.pano_size[0], backend, privileged, pano_source)  # fmt: skip
         setting_stages = []
         batches = -(-n // loop.num_envs)
         for b in tqdm(
@@ -329,6 +333,7 @@ def run(args) -> list[dict]:
                 seed=args.seed,
                 video_envs=args.video_envs,
                 backend=backend,
+                pano_source=args.pano_source,
             )
             r["wall_s"] = time.time() - t0
             r["protocol"] = protocol_name(args)
@@ -372,6 +377,12 @@ def main(argv=None) -> int:
         "--backend", choices=BACKENDS, default="auto",
         help="mjx (batched, jitted), twin (plain MuJoCo), auto: twin on a CPU",
     )  # fmt: skip
+    p.add_argument(
+        "--pano-source",
+        choices=PANO_SOURCES,
+        default="fisheye",
+        help="the ERP stitched from the dual fisheye (as collect's default) or ray-cast directly",
+    )
     p.add_argument("--out", default="runs/eval")
     args = p.parse_args(argv)
     if args.overrides and not args.config:

@@ -50,9 +50,13 @@ class Cameras:
         image_size: int,
         pano_height: int,
         local_cameras: typing.Sequence[str] = embodiment.LOCAL_CAMERAS,
+        pano_source: str = "direct",
     ):
         self.local_cameras = tuple(local_cameras)
-        self.renderer = make_renderer(model, geom_class, image_size, pano_height, local_cameras)
+        # "fisheye": the ERP stitched from the robot's dual-fisheye pair, as on the robot.
+        self.renderer = make_renderer(
+            model, geom_class, image_size, pano_height, local_cameras, pano_source=pano_source
+        )
         self._render = jax.jit(self.renderer.render)
 
     def render(self, poses: FramePoses) -> dict:

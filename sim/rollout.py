@@ -43,11 +43,12 @@ class RolloutResult:
 class ClosedLoop:
     """Jitted reset / step / render of one env batch; reuse it across checkpoints."""
 
-    def __init__(self, env: Env, *, image_size: int, pano_height: int):
+    def __init__(self, env: Env, *, image_size: int, pano_height: int, pano_source: str = "direct"):
         self.env = env
         self.renderer = make_renderer(
-            env.mj_model, env.sim.geom_class, image_size, pano_height, embodiment.LOCAL_CAMERAS
-        )
+            env.mj_model, env.sim.geom_class, image_size, pano_height, embodiment.LOCAL_CAMERAS,
+            pano_source=pano_source,
+        )  # fmt: skip
         self._reset = jax.jit(env.reset)
         self._step = jax.jit(env.step)
         self._render = jax.jit(jax.vmap(self.renderer.render))

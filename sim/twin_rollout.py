@@ -42,6 +42,7 @@ class TwinClosedLoop:
         image_size: int,
         pano_height: int,
         privileged: bool = False,
+        pano_source: str = "direct",
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -52,8 +53,9 @@ class TwinClosedLoop:
         self.max_steps = env.sim.max_steps
         self.privileged = privileged  # add "privileged" [n, p] (TaskSim.privileged_state)
         renderer = make_renderer(
-            env.model, env.sim.geom_class, image_size, pano_height, embodiment.LOCAL_CAMERAS
-        )
+            env.model, env.sim.geom_class, image_size, pano_height, embodiment.LOCAL_CAMERAS,
+            pano_source=pano_source,
+        )  # fmt: skip
         self._render = jax.jit(jax.vmap(renderer.render))
 
     def observe(self) -> dict:
