@@ -60,6 +60,9 @@ def _debug(method: str, name: str | None = None) -> TrainConfig:
         save_every=100,
         log_every=25,
         frozen_dtype="",
+        # Tests and smoke runs freeze the tiny VLM and panorama encoder at their random init on
+        # purpose (the frozen-parameter paths); real runs load them (`pretrained=`, ...).
+        allow_random_frozen=True,
     )
 
 
