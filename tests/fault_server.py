@@ -1,5 +1,8 @@
 """A policy server process whose faults a test injects: ``python tests/fault_server.py FLAG``.
 
+``python tests/fault_server.py FLAG COUNT`` also writes the number of requests answered so far
+to the file COUNT after each one (a test in another process waits on it).
+
 Serves :class:`panovla_jax.serving.server.PolicyServer` on 127.0.0.1 (a free port, printed as
 ``PORT <n>``) with a policy of known chunks: action ``[0]`` is 0.01 × the request number,
 action ``[1]`` is 0.1 × the index in the chunk, the base drives at v_x = 0.195 m/s. While the file
@@ -27,8 +30,9 @@ HORIZON = 10
 
 
 class KnownChunks:
-    def __init__(self, flag: str):
+    def __init__(self, flag: str, count_file: str | None = None):
         self.flag = flag
+        self.count_file = count_file
         self.requests = itertools.count(1)
 
     def validate(self, obs) -> dict:
@@ -44,12 +48,16 @@ class KnownChunks:
         chunk[:, 0] = 0.01 * n
         chunk[:, 1] = 0.1 * np.arange(HORIZON)
         chunk[:, embodiment.ACTION.base.start] = 0.195
+        if self.count_file:
+            tmp = f"{self.count_file}.tmp"
+            Path(tmp).write_text(str(n))
+            os.replace(tmp, self.count_file)
         return {"actions": chunk, "policy_timing": {}}
 
 
 def main() -> None:
     server = PolicyServer(
-        KnownChunks(sys.argv[1]), port=0, metadata={"action_horizon": HORIZON}, workers=1
+        KnownChunks(*sys.argv[1:3]), port=0, metadata={"action_horizon": HORIZON}, workers=1
     )
     server.serve_forever(ready=lambda s: print(f"PORT {s.port}", flush=True))
 
