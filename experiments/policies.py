@@ -12,7 +12,14 @@ Norm stats resolve from an explicit file, else the checkpoint's meta, else the r
 ``assets/norm_stats.json``, else the config's ``data.norm_stats`` / ``<dataset>/norm_stats.json``;
 a checkpoint trained on the synthetic set (``data.source=synthetic``, already in model space)
 gets identity statistics. The tokenizer resolves from an explicit file, else the run's
-``assets/tokenizer.model``, else the config's ``data.tokenizer`` / ``<dataset>/tokenizer.model``.
+``assets/tokenizer.model``, else the config's ``data.tokenizer`` / ``<dataset>/tokenizer.model``;
+a synthetic-set run (its prompts were random token ids, never text) saves a small SentencePiece
+model to its assets (:func:`write_synthetic_tokenizer`), and one saved without it gets the same
+model rebuilt on the spot.
+
+Serving tokenizes strictly: a prompt over the model's ``max_token_len`` tokens (with the state)
+is refused, not truncated -- unless the model is too short for any prompt with its state (the
+tiny debug models), where every prompt is truncated as in training.
 
 The serving transforms are training's ``InputTransform`` (no augmentation) and
 ``OutputTransform``; the policy's raw observation keys are the server's (``"prompt"``).
@@ -41,7 +48,12 @@ from data_pipeline.transforms import (
 from experiments import configs
 from panovla_jax import embodiment
 from panovla_jax.models.panovla import ModelConfig, PanoVLAModel
-from panovla_jax.models.tokenizer import PromptTokenizer, format_prompt, train_tiny_sentencepiece
+from panovla_jax.models.tokenizer import (
+    PromptTokenizer,
+    discretize_state,
+    format_prompt,
+    train_tiny_sentencepiece,
+)
 from panovla_jax.policy import Policy
 from panovla_jax.policy import load_policy as load_policy_with
 from panovla_jax.training.config import TrainConfig
@@ -77,6 +89,27 @@ def write_assets(
     if tokenizer and Path(tokenizer).is_file():
         shutil.copyfile(tokenizer, assets / TOKENIZER_NAME)
     return assets
+
+
+def tiny_tokenizer(out_dir: str | Path) -> Path:
+    """A small SentencePiece model (``out_dir/tok.model``), the same every time: the tokenizer
+    of runs and policies that have none of their own (the synthetic set, fresh weights)."""
+    rng = np.random.default_rng(0)
+    text = [format_prompt("pick up the object", rng.integers(0, 256, 17)) for _ in range(50)]
+    return train_tiny_sentencepiece(Path(out_dir) / "tok", text)
+
+
+def write_synthetic_tokenizer(run_dir: str | Path) -> Path:
+    """``<run>/assets/tokenizer.model`` of a synthetic-set run: :func:`tiny_tokenizer`, so the
+    run serves without a tokenizer argument (its training prompts were token ids, not text)."""
+    assets = Path(run_dir) / ASSETS
+    assets.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = tiny_tokenizer(tmp)
+        staged = assets / f".{TOKENIZER_NAME}.tmp"
+        shutil.copyfile(model, staged)
+        staged.replace(assets / TOKENIZER_NAME)  # never a half-copied tokenizer in the assets
+    return assets / TOKENIZER_NAME
 
 
 def dataset_tokenizer(cfg: TrainConfig) -> Path:
@@ -125,14 +158,20 @@ def resolve_norm_stats(meta: dict, cfg, override: str | None, run_dir: Path) -> 
     raise PolicyError(f"the checkpoint has no norm stats (tried {tried}); pass --norm-stats FILE")
 
 
-def resolve_tokenizer(cfg, override: str | None, run_dir: Path) -> Path:
-    """The prompt tokenizer's file; see the module docstring for the order."""
+SYNTHETIC_TOKENIZER = "tiny SentencePiece (synthetic-set run saved without a tokenizer)"
+
+
+def resolve_tokenizer(cfg, override: str | None, run_dir: Path) -> tuple[Path, str]:
+    """(the prompt tokenizer's file, where it came from); see the module docstring for the
+    order."""
     if override:
-        return Path(override)
+        return Path(override), override
     if (run_dir / ASSETS / TOKENIZER_NAME).is_file():
-        return run_dir / ASSETS / TOKENIZER_NAME
+        return run_dir / ASSETS / TOKENIZER_NAME, str(run_dir / ASSETS / TOKENIZER_NAME)
     if cfg.data.tokenizer or cfg.data.dataset:
-        return dataset_tokenizer(cfg)
+        return dataset_tokenizer(cfg), str(dataset_tokenizer(cfg))
+    if cfg.data.source == "synthetic":
+        return tiny_tokenizer(tempfile.mkdtemp(prefix="panovla-tok-")), SYNTHETIC_TOKENIZER
     raise PolicyError(
         f"no {run_dir / ASSETS / TOKENIZER_NAME} and the checkpoint's config names no "
         "tokenizer (data.tokenizer / data.dataset); "
@@ -173,7 +212,8 @@ def build_transforms(
     path = Path(tokenizer_path)
     if not path.is_file():
         raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
-    vocab = PromptTokenizer(path, model.max_token_len).vocab_size
+    probe = PromptTokenizer(path, model.max_token_len)
+    vocab = probe.vocab_size
     if vocab > model.vocab_size:
         raise PolicyError(
             f"tokenizer {path} has {vocab} tokens, more than the model's vocabulary "
@@ -184,10 +224,20 @@ def build_transforms(
         image_size=tuple(model.image_size),
         pano_size=tuple(model.pano_size),
         model_action_dim=model.action_dim,
-        tokenizer=load_prompt_tokenizer(path, model.max_token_len),
+        tokenizer=load_prompt_tokenizer(
+            path, model.max_token_len, strict=prompts_can_fit(probe, model.max_token_len)
+        ),
         augment=None,
     )
     return ServingInputTransform(transform), OutputTransform(norm_stats)
+
+
+def prompts_can_fit(tokenizer: PromptTokenizer, max_len: int) -> bool:
+    """Whether a one-word instruction with a state fits ``max_len`` tokens: if not (the tiny
+    debug models), strict tokenizing would refuse every prompt, so serving truncates as
+    training did."""
+    state = discretize_state(np.zeros(embodiment.STATE_DIM, np.float32))
+    return len(tokenizer.encode(format_prompt("go", state))) <= max_len
 
 
 def make_transforms_factory(
@@ -207,12 +257,14 @@ def make_transforms_factory(
         except (KeyError, ValueError) as e:
             raise PolicyError(f"checkpoint meta holds no usable config: {e}") from None
         stats, stats_source = resolve_norm_stats(meta, cfg, norm_stats, run_dir)
-        tok = resolve_tokenizer(cfg, tokenizer, run_dir)
+        tok, tok_source = resolve_tokenizer(cfg, tokenizer, run_dir)
         sources.update(
-            norm_stats=stats_source, tokenizer=str(tok), name=cfg.name,
+            norm_stats=stats_source, tokenizer=tok_source, name=cfg.name,
             privileged_state=cfg.data.privileged_state,
         )  # fmt: skip
-        return build_transforms(stats, model, tok)
+        input_t, output_t = build_transforms(stats, model, tok)
+        sources["prompts_truncated"] = not input_t.transform.tokenizer.strict
+        return input_t, output_t
 
     make.sources = sources
     return make
@@ -240,6 +292,8 @@ def load_policy(
         tokenizer_source=factory.sources["tokenizer"],
         # A diagnostic policy that reads the simulator's object positions ("privileged").
         privileged_state=factory.sources["privileged_state"],
+        # True only for a model too short for any prompt with its state (see prompts_can_fit).
+        prompts_truncated=factory.sources["prompts_truncated"],
     )
     return policy
 
@@ -258,9 +312,7 @@ def fresh_policy(config_name: str, overrides=(), tokenizer: str | None = None,
     model = PanoVLAModel(cfg.model)
     params = jax.jit(model.init)(jax.random.key(cfg.seed))
     if tokenizer is None:
-        rng = np.random.default_rng(0)
-        text = [format_prompt("pick up the object", rng.integers(0, 256, 17)) for _ in range(50)]
-        tokenizer = str(train_tiny_sentencepiece(Path(tempfile.mkdtemp()) / "tok", text))
+        tokenizer = str(tiny_tokenizer(tempfile.mkdtemp()))
     input_t, output_t = build_transforms(identity_norm_stats(), cfg.model, tokenizer)
     return Policy(model, params, input_transform=input_t, output_transform=output_t,
                   num_steps=num_steps, metadata={"config": cfg.name})  # fmt: skip

@@ -10,6 +10,11 @@ panorama sizes, padded action dim and prompt tokenizer; no augmentation), sample
 the KV cache, and returns absolute 17-D actions (``OutputTransform``). The sampler is compiled
 and run once before the port opens; then the address is printed.
 
+``--max-message-mb`` caps one observation message (default 128 MiB, far above a frame of four
+224-pixel views and a panorama); a bigger message closes that client's connection unread, and
+the cap is in the metadata (``max_message_bytes``). Prompts over the model's token length are
+refused (``max_prompt_tokens`` in the metadata), not truncated.
+
 Norm stats come from ``--norm-stats``, the tokenizer from ``--tokenizer``, else each resolves
 from the run directory and its config as ``experiments.policies`` says (checkpoint meta, then
 ``assets/``, then the dataset's files; identity statistics for the synthetic set).
@@ -39,12 +44,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--num-steps", type=int, default=10, help="flow integration steps")
     p.add_argument("--seed", type=int, default=0, help="sampling noise seed (fixed per request)")
     p.add_argument("--workers", type=int, default=2, help="inference threads")
+    p.add_argument(
+        "--max-message-mb",
+        type=float,
+        default=128.0,
+        help="largest observation message accepted, MiB (a bigger one closes that connection)",
+    )
     p.add_argument("--verbose", action="store_true", help="log connections")
     args = p.parse_args(argv)
     if not 0 <= args.port < 65536:
         p.error(f"--port must be in 0..65535, got {args.port}")
     if args.num_steps < 1 or args.workers < 1:
         p.error("--num-steps and --workers must be >= 1")
+    if not args.max_message_mb > 0:
+        p.error(f"--max-message-mb must be > 0, got {args.max_message_mb}")
     return args
 
 
@@ -80,8 +93,16 @@ def main(argv=None) -> int:
         f"warm-up {took[1]:.1f} s",
         flush=True,
     )
+    if meta.get("prompts_truncated"):
+        print(f"note: the model's {meta['max_prompt_tokens']} prompt tokens cannot hold a prompt "
+              "with its state: prompts are truncated, as in its training", flush=True)  # fmt: skip
     server = PolicyServer(
-        policy, host=args.host, port=args.port, metadata=meta, workers=args.workers
+        policy,
+        host=args.host,
+        port=args.port,
+        metadata=meta,
+        workers=args.workers,
+        max_message_bytes=int(args.max_message_mb * 2**20),
     )
 
     def ready(srv: PolicyServer):

@@ -3,9 +3,14 @@
 NAME is a registered config (`--list` shows them; `debug` runs on a CPU in about a minute) or
 a JSON file written by an earlier run (`<run_dir>/run.json` holds one under "config").
 The resolved config is printed and saved with every checkpoint. A run directory that already
-holds this run resumes from its newest checkpoint; one of a different run is refused unless
-`overwrite=true`. Several hosts: start one process per host with `--multihost` (and the usual
-JAX coordinator environment); each host reads its own share of the data.
+holds this run resumes from its newest checkpoint that reads (a newer one that is truncated or
+corrupt is skipped with a warning naming the step and why, and moved to
+`<run>/checkpoints_unreadable/`); one of a different run is refused unless `overwrite=true`.
+The run directory is claimed (`run.json`) only once the data has opened, and a data or
+checkpoint problem is one `error: ...` line with exit status 1. `metrics.jsonl` never holds a
+step twice: a resume drops the lines logged past the step it restarts from. Several hosts:
+start one process per host with `--multihost` (and the usual JAX coordinator environment);
+each host reads its own share of the data.
 """
 
 from __future__ import annotations
@@ -21,13 +26,18 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from data_pipeline.manifest import DatasetError
 from experiments import configs, policies
 from panovla_jax.training import checkpoint, sharding
 from panovla_jax.training import trainer as trainer_lib
 from panovla_jax.training.config import TrainConfig
+from panovla_jax.training.metrics_log import MetricsLog
 from panovla_jax.training.synthetic import SyntheticSource
 
 log = logging.getLogger("train")
+
+METRICS_FILE = "metrics.jsonl"  # one JSON line per logged step (training.metrics_log)
+UNREADABLE = "checkpoints_unreadable"  # step folders a resume skipped, moved out of the way
 
 
 class NonFiniteLossError(RuntimeError):
@@ -57,28 +67,43 @@ def run(
     trainer = trainer_lib.build(cfg)
     config_json = cfg.to_json()
     run_dir = Path(cfg.run_dir)
-    resuming = checkpoint.claim_run_dir(run_dir, config_json, overwrite=cfg.overwrite)
-    mngr = checkpoint.manager(run_dir / policies.CHECKPOINTS, keep=cfg.keep)
-    norm_stats = None  # JSON form, for the checkpoint meta; None for synthetic data
+    stats = None
     if data is None:
+        # The data opens before the run directory is claimed: a run refused for its data leaves
+        # nothing behind, so rerunning with the corrected data.dataset= is still this run.
         data, stats = make_data(cfg, trainer.local_batch_size)
-        if stats is not None:
-            norm_stats = {k: v.to_json() for k, v in stats.items()}
-            if jax.process_index() == 0:
-                policies.write_assets(run_dir, stats, policies.dataset_tokenizer(cfg))
-
-    start = checkpoint.latest_step(run_dir / policies.CHECKPOINTS) if resuming else None
-    if start is not None:
-        state, loader_state, _ = trainer.restore_state(mngr, start)
+    resuming = checkpoint.claim_run_dir(run_dir, config_json, overwrite=cfg.overwrite)
+    norm_stats = None  # JSON form, for the checkpoint meta; None for synthetic data
+    if stats is not None:
+        norm_stats = {k: v.to_json() for k, v in stats.items()}
+        if jax.process_index() == 0:
+            policies.write_assets(run_dir, stats, policies.dataset_tokenizer(cfg))
+    elif cfg.data.source == "synthetic" and jax.process_index() == 0:
+        policies.write_synthetic_tokenizer(run_dir)  # so the run serves as it is
+    ckpt_dir = run_dir / policies.CHECKPOINTS
+    mngr = checkpoint.manager(ckpt_dir, keep=cfg.keep)
+    restored = trainer.restore_state(mngr) if resuming else None
+    start = None
+    if restored is not None:
+        start, state, loader_state, _ = restored
         data.set_state(loader_state)
-        print(f"resumed {run_dir} at step {start}", flush=True)
+        skipped = [s for s in checkpoint.steps_newest_first(ckpt_dir) if s > start]
+        if skipped:
+            mngr = _set_aside(mngr, run_dir, skipped, keep=cfg.keep)
+        note = (
+            ""
+            if not skipped
+            else f" (skipped unreadable step(s) {', '.join(map(str, skipped))}, moved to "
+            f"{run_dir / UNREADABLE}; the warnings above say why)"
+        )
+        print(f"resumed {run_dir} at step {start}{note}", flush=True)
     else:
         state = trainer.init_state()
     step = int(state.step)
     print(f"config {cfg.name}:\n{config_json}", flush=True)
     print(trainer_lib.parameter_overview(state), flush=True)
 
-    metrics_file = open(run_dir / "metrics.jsonl", "a")
+    metrics = MetricsLog(run_dir / METRICS_FILE, resume_step=start or 0)
     tb = _tensorboard(run_dir)
     end = cfg.num_train_steps if max_steps is None else min(cfg.num_train_steps, step + max_steps)
     last_saved = start
@@ -88,18 +113,18 @@ def run(
     try:
         while step < end:
             batch = sharding.to_global_batch(next(data), trainer.mesh)
-            state, metrics = trainer.step_fn(state, batch)
+            state, out = trainer.step_fn(state, batch)
             step += 1
-            metrics = jax.device_get(metrics)
-            if not bool(metrics["finite"]):
+            out = jax.device_get(out)
+            if not bool(out["finite"]):
                 mngr.wait_until_finished()
                 raise NonFiniteLossError(
-                    f"non-finite loss ({float(metrics['loss'])}) or gradient at step {step}; "
+                    f"non-finite loss ({float(out['loss'])}) or gradient at step {step}; "
                     f"stopped. Last good checkpoint: "
                     f"{'step ' + str(last_saved) if last_saved is not None else 'none'} in "
                     f"{run_dir / policies.CHECKPOINTS}"
                 )
-            loss = float(metrics["loss"])
+            loss = float(out["loss"])
             history.append(loss)
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.4f}")
@@ -107,13 +132,12 @@ def run(
                 record = {
                     "step": step,
                     "loss": loss,
-                    "grad_norm": float(metrics["grad_norm"]),
-                    "param_norm": float(metrics["param_norm"]),
+                    "grad_norm": float(out["grad_norm"]),
+                    "param_norm": float(out["param_norm"]),
                     "steps_per_s": cfg.log_every / max(time.time() - t0, 1e-9),
                 }
                 t0 = time.time()
-                metrics_file.write(json.dumps(record) + "\n")
-                metrics_file.flush()
+                metrics.write(record)
                 if tb is not None:
                     for k, v in record.items():
                         if k != "step":
@@ -128,10 +152,27 @@ def run(
     finally:
         bar.close()
         mngr.wait_until_finished()
-        metrics_file.close()
+        metrics.close()
         if tb is not None:
             tb.close()
     return {"step": step, "losses": history, "run_dir": str(run_dir)}
+
+
+def _set_aside(mngr, run_dir: Path, steps: list[int], *, keep: int):
+    """Move unreadable step folders out of the checkpoint directory (into ``<run>/UNREADABLE``,
+    kept for a post-mortem) so the resumed run can save those steps again; returns a manager
+    reopened on the directory as it now is."""
+    mngr.close()
+    aside = run_dir / UNREADABLE
+    aside.mkdir(exist_ok=True)
+    for step in steps:
+        dest = aside / str(step)
+        n = 1
+        while dest.exists():  # the same step may go bad twice
+            dest = aside / f"{step}.{n}"
+            n += 1
+        (run_dir / policies.CHECKPOINTS / str(step)).rename(dest)
+    return checkpoint.manager(run_dir / policies.CHECKPOINTS, keep=keep)
 
 
 def _tensorboard(run_dir: Path):
@@ -165,7 +206,13 @@ def main(argv=None) -> int:
         jax.distributed.initialize()
     try:
         result = run(cfg, progress=not args.no_progress)
-    except (NonFiniteLossError, checkpoint.RunMismatchError, configs.ConfigError) as e:
+    except (
+        NonFiniteLossError,
+        checkpoint.RunMismatchError,
+        checkpoint.CheckpointError,
+        configs.ConfigError,
+        DatasetError,
+    ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     losses = result["losses"]

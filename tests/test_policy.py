@@ -219,7 +219,7 @@ def test_state_is_checked_after_the_cast_and_long_prompts_are_refused(
 
 def test_a_prompt_over_the_token_cap_is_an_observation_error(transforms, tokenizer, caplog):
     from data_pipeline.transforms import load_prompt_tokenizer
-    from experiments.serve import ServingInputTransform
+    from experiments.policies import ServingInputTransform
 
     strict = load_prompt_tokenizer(tokenizer, support.MODEL.max_token_len, strict=True)
     input_t, output_t = transforms

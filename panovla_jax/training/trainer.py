@@ -105,9 +105,15 @@ class Trainer:
         """One (asynchronous) checkpoint of `state` at meta["step"]."""
         checkpoint.save(mngr, meta["step"], state.params, state.opt_state, meta)
 
-    def restore_state(self, mngr, step: int) -> tuple[train_state.TrainState, object, dict]:
-        """(train state, data-loader state, meta) of a saved step, restored straight into the
-        trainer's shardings; set the loader state on the data iterator to resume its order."""
+    def restore_state(self, mngr) -> tuple[int, train_state.TrainState, object, dict] | None:
+        """(step, train state, data-loader state, meta) of the newest saved step that restores,
+        straight into the trainer's shardings; None when ``mngr`` holds no steps. Set the loader
+        state on the data iterator to resume its order.
+
+        The one resume path: :func:`checkpoint.restore_latest`, so a newer step whose files are
+        missing, truncated or corrupt is skipped with a warning naming the step and why, and
+        :class:`checkpoint.CheckpointError` says so when no step reads.
+        """
         abstract = self.abstract_state()
 
         def target(tree, shardings):
@@ -115,12 +121,13 @@ class Trainer:
                 lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), tree, shardings
             )
 
-        params, opt_state, meta = checkpoint.restore(
+        step, params, opt_state, meta = checkpoint.restore_latest(
             mngr,
-            step,
             target(abstract.params, self.state_shardings.params),
             target(abstract.opt_state, self.state_shardings.opt_state),
         )
+        if step is None:
+            return None
         trainable, frozen = freeze.partition(params, self.config.frozen)
         state = train_state.TrainState(
             step=jax.numpy.asarray(meta["step"], jax.numpy.int32),
@@ -129,7 +136,7 @@ class Trainer:
             opt_state=opt_state,
             rng=self.state_rng(),
         )
-        return state, _loader_state_from_json(meta["loader_state"]), meta
+        return step, state, _loader_state_from_json(meta["loader_state"]), meta
 
 
 def _loader_state_to_json(state) -> dict:
