@@ -11,11 +11,17 @@ the panorama's ground-truth depth and segmentation as extras ``pano_depth`` / ``
 with ``data_pipeline.writer.DatasetWriter``. Failed attempts are dropped unless
 ``--failures-out`` names a second dataset for them (their unfinished stages have frame -1).
 Without ``--setting`` the attempts cycle through the task's spatial settings.
+
+Every finished episode is committed to its dataset at once (shard and manifest, atomically), so
+a killed run keeps all the episodes it finished, in both datasets; rerunning into the same
+directory is refused with a message unless ``--append``, which adds to what is there (the
+unfinished episode's shard files, if any, are ignored).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 
@@ -23,6 +29,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from data_pipeline.manifest import DatasetError
 from data_pipeline.replay import RESET_KEY_EXTRA
 from data_pipeline.schema import Episode
 from data_pipeline.transforms import PRIVILEGED_EXTRA
@@ -130,8 +137,19 @@ def main(argv=None) -> int:
     writer_opts = dict(
         shard_size=args.shard_size, jpeg_quality=args.jpeg_quality, append=args.append
     )
-    failures = DatasetWriter(args.failures_out, **writer_opts) if args.failures_out else None
-    with DatasetWriter(args.out, **writer_opts) as writer:
+    with contextlib.ExitStack() as stack:
+        try:
+            writer = stack.enter_context(DatasetWriter(args.out, **writer_opts))
+            failures = (
+                stack.enter_context(DatasetWriter(args.failures_out, **writer_opts))
+                if args.failures_out
+                else None
+            )
+        except (FileExistsError, NotADirectoryError, DatasetError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        # Both writers commit each finished episode (durable); leaving the with, on Ctrl-C
+        # too, closes both, so neither dataset loses what it holds.
         bar = tqdm(range(args.episodes), desc=f"collect {args.task}", unit="ep")
         for i in bar:
             setting = settings[i % len(settings)]
@@ -150,8 +168,6 @@ def main(argv=None) -> int:
                 render_time += time.perf_counter() - t1
             done = sum(s for s, _ in tally.values())
             bar.set_postfix(success=f"{done}/{i + 1}")
-    if failures is not None:
-        failures.close()
     print(f"task {args.task}: {args.episodes} attempts")
     for s, (ok, n) in tally.items():
         if n:  # fewer attempts than settings leaves some untried

@@ -1,0 +1,89 @@
+"""``experiments.collect`` killed (SIGKILL) mid-run keeps every episode it finished; rerunning
+into the same directory is refused with one line, and ``--append`` adds to it. Plain MuJoCo,
+tiny renders; the expert is cut short so every attempt is a failure kept in --failures-out."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from data_pipeline.manifest import MANIFEST_NAME, read_manifest
+from data_pipeline.reader import Dataset
+
+REPO = Path(__file__).parent.parent
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
+# 16 control steps per attempt: the expert never finishes, so each attempt is a failure.
+FLAGS = ["--task", "move_pen", "--image-size", "8", "--pano-height", "8", "--max-steps", "16"]
+
+
+def _collect(tmp_path, *extra) -> list[str]:
+    return [sys.executable, "-m", "experiments.collect", *FLAGS, "--out", str(tmp_path / "ok"),
+            "--failures-out", str(tmp_path / "failed"), *extra]  # fmt: skip
+
+
+def _episodes(root: Path) -> int:
+    try:
+        return read_manifest(root)["num_episodes"] if (root / MANIFEST_NAME).exists() else 0
+    except Exception:  # noqa: BLE001 - the manifest is replaced atomically; retry
+        return 0
+
+
+def test_killed_collect_keeps_finished_episodes_and_reruns_refuse_or_append(tmp_path):
+    proc = subprocess.Popen(
+        _collect(tmp_path, "--episodes", "200"), cwd=REPO, env=ENV,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while _episodes(tmp_path / "failed") < 3:
+            assert proc.poll() is None, "collect ended before it was killed"
+            assert time.monotonic() < deadline, "collect wrote no episodes"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    failed = Dataset(tmp_path / "failed")
+    kept = failed.num_episodes
+    assert kept >= 3
+    for i in range(kept):  # every listed episode reads back whole
+        ep = failed.episode(i)
+        assert ep.state.shape[0] == ep.action.shape[0] > 0 and np.isfinite(ep.state).all()
+    failed.close()
+
+    # A plain rerun into the same directories is one line and exit 1; nothing is touched.
+    before = (tmp_path / "failed" / MANIFEST_NAME).read_bytes()
+    rerun = subprocess.run(
+        _collect(tmp_path, "--episodes", "1"), cwd=REPO, env=ENV, capture_output=True, text=True,
+        timeout=240,
+    )  # fmt: skip
+    assert rerun.returncode == 1, rerun.stderr
+    err = rerun.stderr.strip().splitlines()
+    assert err[-1].startswith("error: ") and "already holds a dataset" in err[-1]
+    assert "Traceback" not in rerun.stderr
+    assert (tmp_path / "failed" / MANIFEST_NAME).read_bytes() == before
+
+    # --append resumes: the killed run's episodes stay, one more is added.
+    appended = subprocess.run(
+        _collect(tmp_path, "--episodes", "1", "--append"), cwd=REPO, env=ENV,
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert appended.returncode == 0, appended.stderr
+    assert Dataset(tmp_path / "failed").num_episodes == kept + 1
+
+
+def test_an_out_path_that_is_a_file_is_one_line(tmp_path):
+    (tmp_path / "ok").write_text("not a dataset")
+    proc = subprocess.run(
+        _collect(tmp_path, "--episodes", "1"), cwd=REPO, env=ENV, capture_output=True, text=True,
+        timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: ") and "Traceback" not in proc.stderr
