@@ -1,6 +1,8 @@
 """Replay a tracker recording through whole-body retargeting into the simulated robot.
 
     python -m experiments.retarget --input TRACKS --out DIR [--generate SCRIPT] [--video]
+    python -m experiments.retarget --live CONFIG --out DIR [--duration S] [--task T]
+    python -m experiments.retarget --live CONFIG --check
 
 ``--generate SCRIPT`` first writes a synthetic recording to TRACKS (a preset such as
 ``walk_reach``, ``tour``, ``reach_far``, ``grasp``, ``all``, or "+"-joined segments, see
@@ -14,13 +16,26 @@ ray-cast by ``sim.cameras``) is written with the data pipeline's writer to DIR/d
 gripper tracking error, base command and mode, joint-limit margins) and DIR/replay_summary.json;
 with ``--video``, DIR/replay.mp4: operator skeleton beside the robot, top and side views, with the
 scaled hand targets marked — what a person looks at to judge the retargeting.
+
+A malformed recording (truncated or fake gzip, not UTF-8, non-finite or far-future stamps, no
+frames) is one ``error: FILE:LINE: what`` line and exit status 2; a usable oddity (a stamp going
+back, a long gap) is a ``warning: FILE:LINE: what`` line and the replay goes on.
+
+``--live CONFIG`` reads the headset, controllers and body trackers from a running SteamVR
+(``panovla_jax.teleop.openvr_source``; CONFIG names each device by role or serial) at 25 Hz
+into the same loop, for ``--duration`` seconds or until Ctrl-C, which ends the session and
+keeps what was recorded. ``--check`` prints which SteamVR device plays each part and whether it
+tracks. A bad CONFIG or an unreachable SteamVR is one ``error:`` line and exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
+import logging
+import math
 import sys
 import time
 import typing
@@ -105,8 +120,10 @@ ARM_CHAIN = ("base_link", "link1", "link2", "link3", "link4", "link5", "link6")
 
 
 def replay(
-    recording: st.TrackerRecording,
+    recording: st.TrackerRecording | None,
     *,
+    live=None,
+    duration: float = math.inf,
     config: TeleopConfig | None = None,
     task: str | None = None,
     seed: int = 0,
@@ -120,29 +137,44 @@ def replay(
 
     Each cycle: controller.step(frames, t, measured base pose) → sim.step(action). With
     ``recorder`` (started by the caller) every cycle from the first operating one on is
-    appended with the state before the action and the cameras' frames.
+    appended with the state before the action and the cameras' frames. ``live``: a live
+    tracker source instead of a recording (``ticks(rate_hz, duration)``, as ``UdpReceiver`` and
+    ``OpenVRSource`` have), run for ``duration`` s or until Ctrl-C, which ends it like the end
+    of a recording.
     """
     config = config or TeleopConfig()
     sim = sim or ReplaySim(task, seed)
     controller = TeleopController(sim.model, config)
-    source = st.RecordedSource(recording, realtime=realtime)
     site_ids = [sim.model.site(s).id for s in embodiment.GRIPPER_SITES]
     link_ids = [[sim.model.body(f"{a}_{n}").id for n in ARM_CHAIN] for a in embodiment.ARMS]
     rows: dict[str, list] = {k: [] for k in ReplayLog.__dataclass_fields__ if k != "wall"}
     started = False
     wall0 = time.perf_counter()
-    total = int(np.ceil((source.end_time - source.start_time) / config.dt)) + 2
-    ticks = source.ticks(1.0 / config.dt)
-    for t, frames in tqdm(ticks, total=total, desc="replay", disable=not progress):
-        state_before = sim.state()
-        cmd = controller.step(frames, t, state_before[embodiment.STATE.base].astype(np.float64))
-        operating = cmd.phase is Phase.OPERATING
-        if recorder is not None and (started or operating):
-            images, pano = cameras.capture(sim.data) if cameras else ({}, None)
-            recorder.append(cmd, state_before, images, pano)
-        started = started or operating
-        sim.step(cmd.action)
-        _log_row(rows, sim, cmd, controller, site_ids, link_ids)
+    if live is None:
+        source = st.RecordedSource(recording, realtime=realtime)
+        total = int(np.ceil((source.end_time - source.start_time) / config.dt)) + 2
+        ticks = source.ticks(1.0 / config.dt)
+    else:
+        total = None if math.isinf(duration) else int(duration / config.dt) + 1
+        ticks = live.ticks(1.0 / config.dt, duration)
+    try:
+        for t, frames in tqdm(ticks, total=total, desc="replay", disable=not progress):
+            state_before = sim.state()
+            base = state_before[embodiment.STATE.base].astype(np.float64)
+            cmd = controller.step(frames, t, base)
+            operating = cmd.phase is Phase.OPERATING
+            if recorder is not None and (started or operating):
+                images, pano = cameras.capture(sim.data) if cameras else ({}, None)
+                recorder.append(cmd, state_before, images, pano)
+            started = started or operating
+            sim.step(cmd.action)
+            _log_row(rows, sim, cmd, controller, site_ids, link_ids)
+    except KeyboardInterrupt:
+        if live is None:
+            raise
+        # The operator ends a live session with Ctrl-C: what was recorded is kept.
+    if not rows["time"]:
+        raise KeyboardInterrupt  # interrupted before the first cycle: nothing to summarise
     log = {k: (v if k == "reasons" else np.asarray(v)) for k, v in rows.items()}
     return ReplayLog(**log, wall=time.perf_counter() - wall0)
 
@@ -346,8 +378,21 @@ def _parse(argv):
     p = argparse.ArgumentParser(
         prog="python -m experiments.retarget", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument("--input", required=True, help="tracker recording (.jsonl or .jsonl.gz)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--input", help="tracker recording (.jsonl or .jsonl.gz)")
+    p.add_argument(
+        "--live",
+        metavar="CONFIG",
+        help="SteamVR trackers of a tracker config file instead of a recording",
+    )
+    p.add_argument("--check", action="store_true", help="with --live: list the devices and exit")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=math.inf,
+        metavar="S",
+        help="with --live: seconds to run (default: until Ctrl-C)",
+    )
+    p.add_argument("--out", help="output directory")
     p.add_argument("--generate", metavar="SCRIPT", help="first write a synthetic recording")
     p.add_argument("--noise", type=float, default=0.0, help="generated: position noise σ (m)")
     p.add_argument(
@@ -366,28 +411,76 @@ def _parse(argv):
     p.add_argument("--pano-height", type=int, default=64, help="ERP panorama height (pixels)")
     p.add_argument("--video", action="store_true", help="write replay.mp4")
     p.add_argument("--video-stride", type=int, default=2, help="cycles per video frame")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if (args.input is None) == (args.live is None):
+        p.error("give one of --input TRACKS or --live CONFIG")
+    if args.live and args.generate:
+        p.error("--generate writes a recording; it does not apply to --live")
+    if args.check and not args.live:
+        p.error("--check applies to --live only")
+    if args.out is None and not args.check:
+        p.error("--out is required")
+    if not args.duration > 0:
+        p.error(f"--duration must be > 0 s, got {args.duration}")
+    return args
+
+
+def _open_live(config: str):
+    """(the SteamVR source of a tracker config, None) or (None, one-line error)."""
+    from panovla_jax.teleop.openvr_source import OpenVRUnavailable, open_tracker_source
+
+    try:
+        return open_tracker_source(config), None
+    except (st.StreamFormatError, OpenVRUnavailable) as e:
+        return None, str(e)
 
 
 def main(argv=None) -> int:
     args = _parse(argv)
+    live = None
+    if args.live:
+        live, error = _open_live(args.live)
+        if error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        if args.check:
+            try:
+                print(live.check())
+            finally:
+                live.close()
+            return 0
+    try:
+        return _run(args, live)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _run(args, live) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tracks = Path(args.input)
-    if args.generate:
-        faults = [synthetic.Fault("dropout", t, 0.3) for t in args.dropout]
+    rec = None
+    if live is None:
+        tracks = Path(args.input)
+        if args.generate:
+            faults = [synthetic.Fault("dropout", t, 0.3) for t in args.dropout]
+            try:
+                rec = synthetic.generate(
+                    args.generate, seed=args.seed, noise=args.noise, faults=faults
+                )
+            except ValueError as e:
+                print(f"error: --generate: {e}", file=sys.stderr)
+                return 2
+            st.save_recording(tracks, rec)
+            print(f"wrote {tracks} ({len(rec.frames)} frames, {rec.duration:.1f} s)")
         try:
-            rec = synthetic.generate(args.generate, seed=args.seed, noise=args.noise, faults=faults)
-        except ValueError as e:
-            print(f"error: --generate: {e}", file=sys.stderr)
+            with _quiet(st.log):  # its warnings are printed below, once each
+                rec = st.load_recording(tracks)
+        except (FileNotFoundError, st.StreamFormatError) as e:
+            print(f"error: {e}", file=sys.stderr)
             return 2
-        st.save_recording(tracks, rec)
-        print(f"wrote {tracks} ({len(rec.frames)} frames, {rec.duration:.1f} s)")
-    try:
-        rec = st.load_recording(tracks)
-    except (FileNotFoundError, st.StreamFormatError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        for w in rec.warnings:
+            print(f"warning: {w}", file=sys.stderr)
     sim = ReplaySim(args.task, args.seed)
     recorder = cameras = writer = None
     if not args.no_record:
@@ -404,21 +497,42 @@ def main(argv=None) -> int:
         from sim.cameras import Cameras
 
         cameras = Cameras(sim.model, sim.geom_class, args.image_size, args.pano_height)
-    log = replay(
-        rec, sim=sim, realtime=args.realtime, recorder=recorder, cameras=cameras, progress=True
-    )
+    try:
+        log = replay(
+            rec, live=live, duration=args.duration, sim=sim, realtime=args.realtime,
+            recorder=recorder, cameras=cameras, progress=True,
+        )  # fmt: skip
+    except KeyboardInterrupt:
+        if writer is not None:
+            writer.close()
+        print("interrupted before the first control cycle; nothing recorded", file=sys.stderr)
+        return 130
     summary = summarize(log)
     if recorder is not None and writer is not None:
         if recorder.num_frames:
             summary["episode_index"] = recorder.finish()
             summary["dataset"] = str(out / "dataset")
         writer.close()
+    if not log.operating.any():
+        print("warning: the operator never engaged (no operating cycle): no episode was "
+              "recorded", file=sys.stderr)  # fmt: skip
     plot_summary(log, out / "replay.png")
     if args.video:
         write_video(log, out / "replay.mp4", stride=max(1, args.video_stride))
     (out / "replay_summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     return 0
+
+
+@contextlib.contextmanager
+def _quiet(logger: logging.Logger):
+    """Hold a logger's warnings back (the CLI prints them itself, as ``warning:`` lines)."""
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 if __name__ == "__main__":
