@@ -121,7 +121,7 @@ def test_stopped_server_times_out_and_the_sim_run_resumes(server, tmp_path):
     # simulator's 100-step episode executes a few actions fewer.
     assert 90 <= loop["steps"] <= 100 and loop["faults"][0]["kind"] == "timeout"
     assert "within 0.2 s" in loop["faults"][0]["message"]  # (10 - 8 + 3) control periods
-    assert loop["held_s"] > 1.0
+    assert loop["held_s"] > 0.5  # stopped 1.5 s, less the chunk in hand and the deadline
     assert len(_held_lines(err)) == 1 and "resumed on a fresh chunk" in err
 
 
