@@ -120,9 +120,11 @@ def test_dry_run_logs_every_base_and_arm_command(served, caplog):
     base = [m for m in messages if m.startswith("base")]
     arms = [m for m in messages if m.startswith("arm")]
     grips = [m for m in messages if m.startswith("grip")]
-    assert len(base) == 4 and len(arms) == 8 and len(grips) == 8
+    # 4 actions, then the loop's closing safe stop: zero base velocity, each arm held.
+    assert len(base) == 5 and len(arms) == 10 and len(grips) == 10
     assert "v_x=" in base[0] and "omega=" in base[0]
-    assert sum(m.split()[1] == "left" for m in arms) == 4
+    assert base[-1] == "base  v_x=+0.000 m/s v_y=+0.000 m/s omega=+0.000 rad/s"
+    assert sum(m.split()[1] == "left" for m in arms) == 5
 
 
 def test_chunks_longer_than_the_servers_are_refused(served, capsys):
