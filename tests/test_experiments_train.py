@@ -2,21 +2,28 @@
 moved aside) and training resumes from the previous step with each metrics step logged once; a
 missing, empty or not-a-directory dataset is one ``error:`` line, leaves no ``run.json``, and
 the corrected command then trains; and the README's debug path: a synthetic run serves as it
-is (its tokenizer is saved, or rebuilt for a run saved without one). Tiny ``debug`` config, CPU."""
+is (its tokenizer is saved, or rebuilt for a run saved without one), through ``experiments.serve``
+with its message cap. Tiny ``debug`` config, CPU."""
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
+import websockets
 
 from data_pipeline import DatasetWriter
 from data_pipeline.synthetic import synthetic_episode
 from experiments import policies, train
 from panovla_jax import embodiment
+from panovla_jax.serving.client import PolicyClient
 from panovla_jax.serving.robot_adapter import dry_run_adapter
 from panovla_jax.training import checkpoint
 
@@ -153,3 +160,36 @@ def test_the_readme_debug_run_serves(trained, tmp_path):
     rebuilt = policies.load_policy(old)
     assert rebuilt.metadata["tokenizer_source"] == policies.SYNTHETIC_TOKENIZER
     np.testing.assert_allclose(rebuilt.infer(obs)["actions"], chunk, atol=1e-5)
+
+
+def test_the_readme_debug_run_serves_over_the_cli_with_a_message_cap(trained):
+    """`python -m experiments.serve --checkpoint RUN --max-message-mb 1`: the debug run serves,
+    the cap is in the metadata, a bigger message closes only that connection."""
+    repo = Path(__file__).parent.parent
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.serve", "--checkpoint", str(trained), "--port", "0",
+         "--max-message-mb", "1", "--workers", "1"],
+        cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )  # fmt: skip
+    try:
+        lines = []
+        for line in proc.stdout:  # the address is printed once the sampler is warm
+            lines.append(line)
+            if line.startswith("serving on "):
+                break
+        assert lines and lines[-1].startswith("serving on "), lines
+        uri = lines[-1].split()[2]
+        obs = dry_run_adapter((28, 28), 16).read_observation() | {"prompt": "move the pen"}
+        with PolicyClient(uri) as client:
+            assert client.metadata["max_message_bytes"] == 2**20
+            assert client.infer(obs)["actions"].shape == (8, embodiment.ACTION_DIM)
+            with pytest.raises(websockets.ConnectionClosed):
+                client.send_raw(b"\0" * (2 * 2**20), timeout=30)
+        with PolicyClient(uri) as client:  # the server went on
+            assert client.infer(obs)["actions"].shape == (8, embodiment.ACTION_DIM)
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
+    finally:
+        proc.kill()
+        proc.wait()
