@@ -170,11 +170,12 @@ def replay(
             sim.step(cmd.action)
             _log_row(rows, sim, cmd, controller, site_ids, link_ids)
     except KeyboardInterrupt:
-        if live is None:
+        # The operator ends a live session with Ctrl-C: the cycles done so far are kept.
+        n = min(len(v) for v in rows.values())  # a cycle cut off mid-log is dropped
+        if live is None or n == 0:
             raise
-        # The operator ends a live session with Ctrl-C: what was recorded is kept.
-    if not rows["time"]:
-        raise KeyboardInterrupt  # interrupted before the first cycle: nothing to summarise
+        for v in rows.values():
+            del v[n:]
     log = {k: (v if k == "reasons" else np.asarray(v)) for k, v in rows.items()}
     return ReplayLog(**log, wall=time.perf_counter() - wall0)
 

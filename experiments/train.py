@@ -163,15 +163,16 @@ def _set_aside(mngr, run_dir: Path, steps: list[int], *, keep: int):
     kept for a post-mortem) so the resumed run can save those steps again; returns a manager
     reopened on the directory as it now is."""
     mngr.close()
-    aside = run_dir / UNREADABLE
-    aside.mkdir(exist_ok=True)
-    for step in steps:
-        dest = aside / str(step)
-        n = 1
-        while dest.exists():  # the same step may go bad twice
-            dest = aside / f"{step}.{n}"
-            n += 1
-        (run_dir / policies.CHECKPOINTS / str(step)).rename(dest)
+    if jax.process_index() == 0:  # one host moves the shared folders
+        aside = run_dir / UNREADABLE
+        aside.mkdir(exist_ok=True)
+        for step in steps:
+            dest = aside / str(step)
+            n = 1
+            while dest.exists():  # the same step may go bad twice
+                dest = aside / f"{step}.{n}"
+                n += 1
+            (run_dir / policies.CHECKPOINTS / str(step)).rename(dest)
     return checkpoint.manager(run_dir / policies.CHECKPOINTS, keep=keep)
 
 

@@ -120,3 +120,22 @@ def test_input_and_live_are_exclusive(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         retarget.main(["--out", str(tmp_path)])
     assert e.value.code == 2 and "one of --input TRACKS or --live CONFIG" in capsys.readouterr().err
+
+
+def test_ctrl_c_ends_a_live_session_and_keeps_its_cycles(steamvr, tmp_path):
+    path, system, calls = steamvr
+    read = system.getDeviceToAbsoluteTrackingPose
+    count = []
+
+    def read_then_interrupt(*args):
+        count.append(1)
+        if len(count) == 6:  # the operator presses Ctrl-C during the sixth sample
+            raise KeyboardInterrupt
+        return read(*args)
+
+    system.getDeviceToAbsoluteTrackingPose = read_then_interrupt
+    out = tmp_path / "out"
+    assert retarget.main(["--live", str(path), "--out", str(out), "--no-record"]) == 0
+    summary = json.loads((out / "replay_summary.json").read_text())
+    assert summary["cycles"] == 5
+    assert (out / "replay.png").is_file() and calls == ["init", "shutdown"]
