@@ -311,7 +311,7 @@ def _run(args, client, client_name: str) -> int:
 
         try:
             robot = load_robot(args.robot)
-        except RobotFault as e:
+        except (RobotFault, OSError) as e:  # a config, bus or camera that is not there
             print(f"error: {e}", file=sys.stderr)
             return 1
         adapter = robot
