@@ -203,6 +203,11 @@ def main(argv=None) -> int:
     except configs.ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         return 2
+    try:  # no silent random start of a frozen Gemma or panorama encoder
+        cfg.check_frozen_sources()
+    except ValueError as e:
+        print(f"config error: {e}", file=sys.stderr)
+        return 2
     if args.multihost:
         jax.distributed.initialize()
     try:

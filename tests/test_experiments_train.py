@@ -193,3 +193,12 @@ def test_the_readme_debug_run_serves_over_the_cli_with_a_message_cap(trained):
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_a_frozen_group_with_nothing_to_load_names_the_override(capsys):
+    from experiments import train
+
+    rc = train.main(["--config", "pi05_move_pen", "data.dataset=/nonexistent"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "pretrained=" in err and "allow_random_frozen" in err
