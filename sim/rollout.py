@@ -59,12 +59,7 @@ class ClosedLoop:
 
     def observe(self, state) -> dict:
         images = jax.device_get(self._render(state.data))
-        return {
-            "images": {c: images[c]["rgb"] for c in embodiment.LOCAL_CAMERAS},
-            "pano": images[embodiment.PANO_CAMERA]["rgb"],
-            "state": np.asarray(state.obs["state"], np.float32),
-            "prompt": self.env.instructions(state),
-        }
+        return policy_observation(images, state.obs["state"], self.env.instructions(state))
 
     def run(
         self,
@@ -114,6 +109,17 @@ class ClosedLoop:
             render_s=render_s,
             frames=frames,
         )
+
+
+def policy_observation(images: dict, states, prompts: list[str]) -> dict:
+    """The :data:`PolicyFn` observation of n envs from their rendered cameras ({camera:
+    {"rgb": uint8 [n, ...]}}), states [n, 17] and prompts."""
+    return {
+        "images": {c: images[c]["rgb"] for c in embodiment.LOCAL_CAMERAS},
+        "pano": images[embodiment.PANO_CAMERA]["rgb"],
+        "state": np.asarray(states, np.float32),
+        "prompt": list(prompts),
+    }
 
 
 def video_frame(obs: dict, envs: int) -> np.ndarray:

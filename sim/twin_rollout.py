@@ -20,7 +20,7 @@ import numpy as np
 from panovla_jax import embodiment
 from sim.cameras import FramePoses, frame_poses
 from sim.env import MujocoEnv, env_keys, make_renderer
-from sim.rollout import PolicyFn, RolloutResult, video_frame
+from sim.rollout import PolicyFn, RolloutResult, policy_observation, video_frame
 
 
 def _stacked_poses(datas) -> FramePoses:
@@ -61,12 +61,11 @@ class TwinClosedLoop:
     def observe(self) -> dict:
         """The policy's observation of every env (the layout of ``sim.rollout.PolicyFn``)."""
         images = jax.device_get(self._render(_stacked_poses([e.data for e in self.envs])))
-        obs = {
-            "images": {c: images[c]["rgb"] for c in embodiment.LOCAL_CAMERAS},
-            "pano": images[embodiment.PANO_CAMERA]["rgb"],
-            "state": np.stack([e.obs()["state"] for e in self.envs]).astype(np.float32),
-            "prompt": [e.instruction for e in self.envs],
-        }
+        obs = policy_observation(
+            images,
+            np.stack([e.obs()["state"] for e in self.envs]),
+            [e.instruction for e in self.envs],
+        )
         if self.privileged:
             obs["privileged"] = np.stack([e.privileged_state() for e in self.envs])
         return obs

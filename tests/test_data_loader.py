@@ -236,6 +236,7 @@ def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp
         norm_stats: str = ""
         num_workers: int = 0
         augment: bool = False
+        privileged_state: bool = False
 
     @dataclasses.dataclass(frozen=True)
     class Model:
