@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -53,6 +55,38 @@ class KnownChunks:
             Path(tmp).write_text(str(n))
             os.replace(tmp, self.count_file)
         return {"actions": chunk, "policy_timing": {}}
+
+
+class FaultServerProcess:
+    """This file as its own process, as the tests run it: ``uri`` to connect to; create
+    ``flag`` to make it answer errors; ``requests()`` counts the requests it has answered;
+    ``close()`` ends it (after a SIGCONT, should the test have stopped it)."""
+
+    def __init__(self, tmp: Path):
+        self.flag, self.count_file = tmp / "fail", tmp / "count"
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), str(self.flag), str(self.count_file)],
+            cwd=Path(__file__).resolve().parents[1],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1", "JAX_PLATFORMS": "cpu"},
+        )
+        line = self.proc.stdout.readline()
+        assert line.startswith("PORT "), line
+        self.uri = f"ws://127.0.0.1:{int(line.split()[1])}"
+
+    def requests(self) -> int:
+        try:
+            return int(self.count_file.read_text())
+        except (FileNotFoundError, ValueError):
+            return 0
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGCONT)
+            self.proc.kill()
+        self.proc.wait()
 
 
 def main() -> None:

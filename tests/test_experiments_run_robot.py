@@ -18,31 +18,17 @@ import pytest
 
 from experiments import run_robot
 
-HERE = Path(__file__).parent
-REPO = HERE.parent
+sys.path.insert(0, os.path.dirname(__file__))
+from fault_server import FaultServerProcess  # noqa: E402
+
+REPO = Path(__file__).parent.parent
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "JAX_PLATFORMS": "cpu"}
 RUN_TIMEOUT_S = 120  # a run_robot process never takes longer, faults included
 SIM_FLAGS = ["--sim", "move_pen", "--image-size", "16", "--pano-height", "8", "--no-progress"]
 
 
-class Server:
-    """tests/fault_server.py as its own process, counting the requests it answers."""
-
-    def __init__(self, tmp: Path):
-        self.flag, self.count_file = tmp / "fail", tmp / "count"
-        self.proc = subprocess.Popen(
-            [sys.executable, str(HERE / "fault_server.py"), str(self.flag), str(self.count_file)],
-            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=ENV,
-        )  # fmt: skip
-        line = self.proc.stdout.readline()
-        assert line.startswith("PORT "), line
-        self.uri = f"ws://127.0.0.1:{int(line.split()[1])}"
-
-    def requests(self) -> int:
-        try:
-            return int(self.count_file.read_text())
-        except (FileNotFoundError, ValueError):
-            return 0
+class Server(FaultServerProcess):
+    """The fault server, waited on by request count."""
 
     def wait_for_requests(self, n: int, robot: subprocess.Popen, timeout: float = 90.0) -> None:
         deadline = time.monotonic() + timeout
@@ -50,12 +36,6 @@ class Server:
             assert robot.poll() is None, f"run_robot ended early: {robot.communicate()}"
             assert time.monotonic() < deadline, "run_robot never got going"
             time.sleep(0.02)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGCONT)
-            self.proc.kill()
-        self.proc.wait()
 
 
 @pytest.fixture

@@ -8,11 +8,9 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,37 +21,18 @@ from panovla_jax.serving import runtime
 from panovla_jax.serving.client import PolicyClient, RequestTimeout
 from panovla_jax.serving.robot_adapter import dry_run_adapter, hold_action
 
-HERE = Path(__file__).parent
-REPO = HERE.parent
+sys.path.insert(0, os.path.dirname(__file__))
+from fault_server import FaultServerProcess  # noqa: E402
+
 SPC = 8  # steps per chunk; the server's chunks have 10 actions
 FAULT_AT = 20  # control step at which a fault is injected
 
 
-class Server:
-    """tests/fault_server.py as its own process."""
-
-    def __init__(self, tmp: Path):
-        self.flag = tmp / "fail"
-        self.proc = subprocess.Popen(
-            [sys.executable, str(HERE / "fault_server.py"), str(self.flag)],
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", "JAX_PLATFORMS": "cpu"},
-        )
-        line = self.proc.stdout.readline()
-        assert line.startswith("PORT "), line
-        self.uri = f"ws://127.0.0.1:{int(line.split()[1])}"
+class Server(FaultServerProcess):
+    """The fault server, with a client of short connect timeouts."""
 
     def connect(self) -> PolicyClient:
         return PolicyClient(self.uri, connect_timeout=0.5, open_timeout=0.5)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGCONT)
-            self.proc.kill()
-        self.proc.wait()
 
 
 @pytest.fixture
