@@ -27,6 +27,9 @@ from panovla_jax.serving.client import PolicyClient
 from panovla_jax.serving.robot_adapter import dry_run_adapter
 from panovla_jax.training import checkpoint
 
+sys.path.insert(0, os.path.dirname(__file__))
+import checkpoint_faults  # noqa: E402
+
 # Small and fast: 6 steps, a checkpoint every 3, every step logged.
 FLAGS = ["num_train_steps=6", "save_every=3", "log_every=1", "batch_size_per_device=2"]
 
@@ -51,24 +54,14 @@ def trained(tmp_path_factory):
     return run_dir
 
 
-def _truncate_params(step_dir):
-    files = sorted((p for p in (step_dir / "params").rglob("*") if p.is_file()),
-                   key=lambda p: p.stat().st_size)  # fmt: skip
-    for f in files[-3:]:  # the data files: the largest ones
-        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
-
-
-def _truncate_meta(step_dir):
-    for f in (step_dir / "meta").rglob("*"):
-        if f.is_file():
-            f.write_bytes(f.read_bytes()[:5])
-
-
-def _remove_params(step_dir):
-    shutil.rmtree(step_dir / "params")
-
-
-@pytest.mark.parametrize("corrupt", [_truncate_params, _truncate_meta, _remove_params])
+@pytest.mark.parametrize(
+    "corrupt",
+    [
+        checkpoint_faults.truncate_params,
+        checkpoint_faults.truncate_meta,
+        checkpoint_faults.remove_params,
+    ],
+)
 def test_a_corrupted_newest_checkpoint_is_skipped_and_training_resumes_before_it(
     trained, tmp_path, corrupt, capsys, caplog
 ):
@@ -94,7 +87,7 @@ def test_when_no_checkpoint_reads_training_stops_with_one_line(trained, tmp_path
     run_dir = tmp_path / "debug"
     shutil.copytree(trained, run_dir)
     for step in (3, 6):
-        _remove_params(run_dir / policies.CHECKPOINTS / str(step))
+        checkpoint_faults.remove_params(run_dir / policies.CHECKPOINTS / str(step))
     capsys.readouterr()
     assert _main(run_dir, "num_train_steps=9") == 1
     err = capsys.readouterr().err.strip().splitlines()

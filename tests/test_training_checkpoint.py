@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
+import os
+import sys
 
 import jax
 import numpy as np
@@ -14,6 +15,9 @@ import pytest
 
 from panovla_jax.training import checkpoint
 from panovla_jax.training.metrics_log import MetricsLog
+
+sys.path.insert(0, os.path.dirname(__file__))
+import checkpoint_faults  # noqa: E402
 
 
 def _tree(step: int) -> dict:
@@ -31,23 +35,6 @@ def run(tmp_path):
     return directory
 
 
-def _truncate_params(step_dir):
-    files = sorted((p for p in (step_dir / "params").rglob("*") if p.is_file()),
-                   key=lambda p: p.stat().st_size)  # fmt: skip
-    for f in files[-3:]:  # the data files: the largest ones
-        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
-
-
-def _truncate_meta(step_dir):
-    for f in (step_dir / "meta").rglob("*"):
-        if f.is_file():
-            f.write_bytes(f.read_bytes()[:5])
-
-
-def _remove_params(step_dir):
-    shutil.rmtree(step_dir / "params")
-
-
 def _abstract():
     return (
         jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), _tree(0)),
@@ -55,7 +42,14 @@ def _abstract():
     )
 
 
-@pytest.mark.parametrize("corrupt", [_truncate_params, _truncate_meta, _remove_params])
+@pytest.mark.parametrize(
+    "corrupt",
+    [
+        checkpoint_faults.truncate_params,
+        checkpoint_faults.truncate_meta,
+        checkpoint_faults.remove_params,
+    ],
+)
 def test_restore_falls_back_to_the_newest_step_that_reads(run, corrupt, caplog):
     corrupt(run / "30")
     caplog.set_level(logging.WARNING, logger="panovla_jax.training.checkpoint")
@@ -74,7 +68,7 @@ def test_restore_falls_back_to_the_newest_step_that_reads(run, corrupt, caplog):
 
 def test_when_no_step_reads_the_error_lists_each_and_why(run):
     for step in (10, 20, 30):
-        _remove_params(run / str(step))
+        checkpoint_faults.remove_params(run / str(step))
     mngr = checkpoint.manager(run, keep=5, async_save=False)
     with pytest.raises(checkpoint.CheckpointError, match=r"step 30 .*missing.*step 20 .*step 10"):
         checkpoint.restore_latest(mngr, *_abstract())
