@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 
 from experiments import configs, evaluate, policies, train
+from sim import metrics
+from sim.render import PANO_SOURCES
 from sim.tasks import get_task
 
 ENCODER_METHODS = {"ours": "panovla", "siglip": "panovla_siglip"}
@@ -82,7 +84,11 @@ def main(argv=None) -> int:
         help="expert sizes for the SigLIP rows (default: pano_100m, as the paper)",
     )
     p.add_argument("--base-config", default="", help="registered config the cells start from")
-    p.add_argument("--trials", type=int, default=15)
+    p.add_argument(
+        "--trials", type=int, default=None, help="per setting (default: the paper's 15 per task)"
+    )
+    p.add_argument("--backend", choices=evaluate.BACKENDS, default="auto", help="as for evaluate")
+    p.add_argument("--pano-source", choices=PANO_SOURCES, default="fisheye", help="as for evaluate")
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--out", default="runs/ablate")
     p.add_argument("overrides", nargs="*", help="field=value overrides for every cell")
@@ -107,17 +113,26 @@ def main(argv=None) -> int:
             print(f"config error: {e}", file=sys.stderr)
             return 2
         print(f"== cell {encoder} / {expert}", flush=True)
+        settings = list(get_task(args.task).settings)
+        # The paper runs each ablation cell for 15 trials on Move Pen: its protocol by default.
+        trials = (
+            {s: args.trials for s in settings}
+            if args.trials
+            else metrics.trial_plan(settings, "paper")
+        )
         train.run(cfg, progress=True)
         res = evaluate.evaluate_policy(
             policies.load_policy(cfg.run_dir, num_steps=10),
             cfg.run_dir,
             args.task,
-            trials=args.trials,
-            settings=list(get_task(args.task).settings),
+            trials=trials,
+            settings=settings,
             envs=args.envs,
             steps_per_chunk=8,
             max_steps=None,
             seed=0,
+            backend=evaluate.resolve_backend(args.backend),
+            pano_source=args.pano_source,
         )
         o = res["overall"]
         rows.append(
