@@ -54,6 +54,7 @@ from panovla_jax.teleop.stream import (
     StreamFormatError,
     TrackerFrame,
     from_y_up,
+    paced,
 )
 
 CONFIG_FORMAT = "panovla-openvr-trackers"
@@ -291,16 +292,9 @@ class OpenVRSource:
     ) -> Iterator[tuple[float, list[TrackerFrame]]]:
         """Wall-clock control ticks at ``rate_hz`` for ``duration`` s: (time, [one sample]),
         like ``UdpReceiver.ticks``, so the teleop loop drives either source the same way."""
-        period = 1.0 / rate_hz
-        t0 = self._clock()
-        k = 0
-        while k * period <= duration:
-            delay = t0 + k * period - self._clock()
-            if delay > 0:
-                self._sleep(delay)
+        for _ in paced(rate_hz, duration, self._clock, self._sleep):
             frames = self.poll()
             yield frames[0].timestamp, frames
-            k += 1
 
     def check(self) -> str:
         """A printable line per device: which SteamVR device it is and whether it tracks."""

@@ -533,6 +533,21 @@ class RecordedSource:
 # --- live UDP ---------------------------------------------------------------------------------
 
 
+def paced(rate_hz: float, duration: float, clock, sleep) -> Iterator[int]:
+    """Tick indices k = 0, 1, ... at the wall-clock instants t0 + k / rate_hz (``clock()`` at
+    the start is t0), for ``duration`` seconds: a late tick runs at once, the next keeps the
+    grid, so a live loop does not drift."""
+    period = 1.0 / rate_hz
+    t0 = clock()
+    k = 0
+    while k * period <= duration:
+        delay = t0 + k * period - clock()
+        if delay > 0:
+            sleep(delay)
+        yield k
+        k += 1
+
+
 class UdpReceiver:
     """Live tracker frames from UDP datagrams (one message each, JSON or msgpack).
 
@@ -620,15 +635,8 @@ class UdpReceiver:
         self, rate_hz: float, duration: float = math.inf
     ) -> Iterator[tuple[float, list[TrackerFrame]]]:
         """Wall-clock control ticks at ``rate_hz`` for ``duration`` s: (time, new frames)."""
-        period = 1.0 / rate_hz
-        t0 = self._clock()
-        k = 0
-        while k * period <= duration:
-            delay = t0 + k * period - self._clock()
-            if delay > 0:
-                time.sleep(delay)
+        for _ in paced(rate_hz, duration, self._clock, time.sleep):
             yield self._clock(), self.poll()
-            k += 1
 
     def close(self) -> None:
         self._sock.close()
