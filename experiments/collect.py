@@ -36,7 +36,7 @@ from data_pipeline.transforms import PRIVILEGED_EXTRA
 from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
 from sim.cameras import Cameras, frame_poses
-from sim.env import MujocoEnv
+from sim.env import FISHEYE_CAMERA, MujocoEnv
 from sim.experts import ArmIK, make_expert, run_episode
 from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
@@ -56,6 +56,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="fisheye: the ERP stitched from the dual-fisheye pair, as on the robot; direct: "
         "ray-cast ERP",
     )  # fmt: skip
+    p.add_argument(
+        "--keep-fisheye", action="store_true",
+        help="also store the raw dual-fisheye pair per frame (extra pano_fisheye; fisheye source)",
+    )  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (25 Hz steps)")
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
@@ -71,6 +75,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.image_size < 8 or args.pano_height < 8:
         p.error("--image-size and --pano-height must be at least 8 pixels")
+    if args.keep_fisheye and args.pano_source != "fisheye":
+        p.error("--keep-fisheye stores the dual-fisheye pair of --pano-source fisheye")
     if args.max_steps is not None and args.max_steps < 1:
         p.error(f"--max-steps must be >= 1, got {args.max_steps}")
     return args
@@ -81,14 +87,14 @@ class Collector:
 
     def __init__(
         self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
-        pano_source: str = "direct",
+        pano_source: str = "direct", keep_fisheye: bool = False,
     ):  # fmt: skip
         self.task = get_task(task_name)
         self.env = MujocoEnv(task_name, max_steps=max_steps)
         self.expert = make_expert(self.env, ArmIK())
         self.cameras = Cameras(
             self.env.model, self.env.sim.geom_class, image_size, pano_height,
-            pano_source=pano_source,
+            pano_source=pano_source, keep_fisheye=keep_fisheye,
         )  # fmt: skip
 
     def attempt(self, key, setting: str) -> dict:
@@ -101,7 +107,7 @@ class Collector:
     def episode(self, rollout: dict, setting: str, key) -> Episode:
         """Render every frame and assemble the schema episode (``key``: its env reset key)."""
         images = {cam: [] for cam in embodiment.LOCAL_CAMERAS}
-        pano, depth, seg = [], [], []
+        pano, depth, seg, fisheye = [], [], [], []
         poses = [f for f, _ in rollout["frames"]]
         for frame in poses:
             out = self.cameras.render(frame)
@@ -111,6 +117,8 @@ class Collector:
             pano.append(p["rgb"])
             depth.append(p["depth"])
             seg.append(p["seg"].astype(np.uint8))
+            if FISHEYE_CAMERA in out:
+                fisheye.append(out[FISHEYE_CAMERA]["rgb"])
         t = len(poses)
         return Episode(
             images={cam: np.stack(v) for cam, v in images.items()},
@@ -128,6 +136,8 @@ class Collector:
                 "pano_seg": np.stack(seg),
                 PRIVILEGED_EXTRA: np.stack([p for _, p in rollout["frames"]]),
                 RESET_KEY_EXTRA: np.tile(np.asarray(jax.random.key_data(key), np.uint32), (t, 1)),
+                # The raw dual-fisheye pair [t, 2, S, S, 3] the ERP was stitched from.
+                **({FISHEYE_CAMERA: np.stack(fisheye)} if fisheye else {}),
             },
         )
 
@@ -140,6 +150,7 @@ def main(argv=None) -> int:
         pano_height=args.pano_height,
         max_steps=args.max_steps,
         pano_source=args.pano_source,
+        keep_fisheye=args.keep_fisheye,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

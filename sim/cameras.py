@@ -51,12 +51,15 @@ class Cameras:
         pano_height: int,
         local_cameras: typing.Sequence[str] = embodiment.LOCAL_CAMERAS,
         pano_source: str = "direct",
+        keep_fisheye: bool = False,
     ):
         self.local_cameras = tuple(local_cameras)
-        # "fisheye": the ERP stitched from the robot's dual-fisheye pair, as on the robot.
+        # "fisheye": the ERP stitched from the robot's dual-fisheye pair, as on the robot;
+        # keep_fisheye also returns the raw pair (under sim.env.FISHEYE_CAMERA).
         self.renderer = make_renderer(
-            model, geom_class, image_size, pano_height, local_cameras, pano_source=pano_source
-        )
+            model, geom_class, image_size, pano_height, local_cameras, pano_source=pano_source,
+            keep_fisheye=keep_fisheye,
+        )  # fmt: skip
         self._render = jax.jit(self.renderer.render)
 
     def render(self, poses: FramePoses) -> dict:

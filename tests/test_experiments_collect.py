@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from data_pipeline.manifest import MANIFEST_NAME, read_manifest
 from data_pipeline.reader import Dataset
@@ -87,3 +88,19 @@ def test_an_out_path_that_is_a_file_is_one_line(tmp_path):
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
     assert lines[-1].startswith("error: ") and "Traceback" not in proc.stderr
+
+
+def test_collect_can_keep_the_raw_dual_fisheye_pair(tmp_path):
+    from experiments import collect
+    from sim.render import fisheye_size_for
+
+    out = tmp_path / "data"
+    argv = ["--task", "move_pen", "--episodes", "1", "--out", str(out), "--image-size", "8",
+            "--pano-height", "8", "--keep-fisheye"]  # fmt: skip
+    assert collect.main(argv) == 0
+    ep = Dataset(out).episode(0)
+    s = fisheye_size_for(8)
+    assert ep.extras["pano_fisheye"].shape == (ep.num_frames, 2, s, s, 3)
+    assert ep.extras["pano_fisheye"].dtype == np.uint8 and ep.extras["pano_fisheye"].any()
+    with pytest.raises(SystemExit):
+        collect.main([*argv[:-1], "--keep-fisheye", "--pano-source", "direct"])
