@@ -7,12 +7,20 @@ code) and publishes feedback frames like the real device. ``stop()`` silences it
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 import struct
 import threading
 import time
+import uuid
 
 import can
+import cv2
+import numpy as np
+
+from panovla_jax import embodiment, spherical
+from panovla_jax.robot.cameras import save_fisheye_calibration
 
 _I32x2 = struct.Struct(">ii")
 
@@ -176,3 +184,76 @@ class SimRanger(_Device):
     def last_command(self):
         with self._lock:
             return self.commands[-1] if self.commands else None
+
+
+def wait_until(cond, timeout: float = 2.0) -> bool:
+    """Poll ``cond()`` every 10 ms until it holds (True) or ``timeout`` s pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+# Feedback bound of the simulated rig's devices: far wider than the real ones need (0.1 s arm,
+# 0.25 s base), because the simulators share 2 loaded cores with the test suite's workers.
+RIG_FEEDBACK_TIMEOUT = 1.5
+
+
+def _bus(channel: str) -> dict:
+    return {"channel": channel, "interface": "virtual", "feedback_timeout": RIG_FEEDBACK_TIMEOUT}
+
+
+def write_rig_config(tmp_path):
+    """A robot config file over virtual-bus channels and image-sequence cameras in tmp_path:
+    (path, {"left" | "right" | "base": channel})."""
+    tag = uuid.uuid4().hex[:6]
+    channels = {"left": f"L-{tag}", "right": f"R-{tag}", "base": f"B-{tag}"}
+    lens = {"centre": [31.5, 31.5], "radius": 32.0, "fov_deg": 200.0}
+    save_fisheye_calibration(tmp_path / "fisheye.json", [lens, lens])
+    lenses = spherical.ideal_lenses(64)
+    raw = np.concatenate(
+        [np.rint(127 + 100 * spherical.calibrated_fisheye_rays(le, 64, 64)[0]) for le in lenses], 1
+    ).astype(np.uint8)
+    for name in ("pano", *embodiment.LOCAL_CAMERAS):
+        img = raw if name == "pano" else np.full((48, 64, 3), 80, np.uint8)
+        for i in range(3):
+            cv2.imwrite(str(tmp_path / f"{name}_{i:03d}.png"), img)
+    doc = {
+        "format": "panovla-robot",
+        "version": 1,
+        "arms": {a: _bus(channels[a]) for a in embodiment.ARMS},
+        "base": _bus(channels["base"]),
+        "cameras": {
+            "pano": {"sources": ["pano_%03d.png"], "calibration": "fisheye.json"},
+            **{n: {"source": f"{n}_%03d.png"} for n in embodiment.LOCAL_CAMERAS},
+            "pano_height": 16,
+            "image_size": [24, 32],
+            "max_age": 30.0,  # the image sequences end at once; their frames must stay usable
+        },
+    }
+    # OpenCV opens sequences relative to the working directory: give it absolute patterns.
+    doc["cameras"]["pano"]["sources"] = [str(tmp_path / "pano_%03d.png")]
+    for n in embodiment.LOCAL_CAMERAS:
+        doc["cameras"][n]["source"] = str(tmp_path / f"{n}_%03d.png")
+    path = tmp_path / "robot.json"
+    path.write_text(json.dumps(doc))
+    return path, channels
+
+
+@contextlib.contextmanager
+def simulated_rig(tmp_path):
+    """The config of :func:`write_rig_config` with both arms and the base simulated on its
+    channels: yields (path, {"left" | "right" | "base": device}); stops them after."""
+    path, channels = write_rig_config(tmp_path)
+    devices = {
+        "left": SimPiper(channels["left"]),
+        "right": SimPiper(channels["right"]),
+        "base": SimRanger(channels["base"]),
+    }
+    try:
+        yield path, devices
+    finally:
+        for d in devices.values():
+            d.stop()

@@ -156,18 +156,10 @@ def test_unreachable_server_is_one_line(capsys):
 @pytest.fixture
 def rig(tmp_path):
     pytest.importorskip("piper_sdk", reason="the 'robot' extra (piper-sdk) is not installed")
-    from tests.robot_sim_devices import SimPiper, SimRanger
-    from tests.test_robot_rig import _write_rig
+    from tests.robot_sim_devices import simulated_rig
 
-    path, channels = _write_rig(tmp_path)
-    devices = {
-        "left": SimPiper(channels["left"]),
-        "right": SimPiper(channels["right"]),
-        "base": SimRanger(channels["base"]),
-    }
-    yield path, devices
-    for d in devices.values():
-        d.stop()
+    with simulated_rig(tmp_path) as rig:
+        yield rig
 
 
 def test_robot_check_reads_every_device(rig, capsys):

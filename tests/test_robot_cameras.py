@@ -19,6 +19,7 @@ from panovla_jax.robot.cameras import (
     open_capture,
     save_fisheye_calibration,
 )
+from tests.robot_sim_devices import wait_until
 
 LENS_H, LENS_W = 96, 112
 CALIB = [
@@ -60,21 +61,12 @@ def _local_stream(tmp_path, name, colour):
     return str(tmp_path / f"{name}_%03d.png")
 
 
-def _wait(cond, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return False
-
-
 def test_calibrated_dual_fisheye_matches_the_direct_erp(tmp_path):
     lenses = load_fisheye_calibration(save_fisheye_calibration(tmp_path / "fisheye.json", CALIB))
     assert lenses[1].fov == pytest.approx(math.radians(204.0))
     pattern = _write_stream(tmp_path, lenses)
     grabber = FrameGrabber("pano", open_capture(pattern, "pano"))
-    assert _wait(lambda: grabber.latest() is not None)
+    assert wait_until(lambda: grabber.latest() is not None)
     h = 32
     direct = scene(spherical.erp_rays(h, 2 * h))
     pano = DualFisheyeCamera([grabber], lenses, pano_height=h)
@@ -103,7 +95,7 @@ def test_two_device_stream_equals_side_by_side(tmp_path):
     one = FrameGrabber("pano", open_capture(pattern, "pano"))
     two = [FrameGrabber(f"pano{k}", open_capture(str(tmp_path / f"lens{k}_%03d.png"), "pano"))
            for k in (0, 1)]  # fmt: skip
-    assert _wait(lambda: one.latest() is not None and all(g.latest() is not None for g in two))
+    assert wait_until(lambda: one.latest() is not None and all(g.latest() is not None for g in two))
     a = DualFisheyeCamera([one], lenses, 16).read().image
     b = DualFisheyeCamera(two, lenses, 16).read().image
     np.testing.assert_array_equal(a, b)
@@ -122,7 +114,7 @@ def test_rig_cameras_read_and_refuse_stale_frames(tmp_path):
         for name, c in colours.items()
     }
     rig = RigCameras(pano, local, max_age=5.0)
-    assert _wait(lambda: all(c.grabber.latest() is not None for c in local.values()))
+    assert wait_until(lambda: all(c.grabber.latest() is not None for c in local.values()))
     frames = rig.read()
     assert set(frames) == set(embodiment.LOCAL_CAMERAS) | {embodiment.PANO_CAMERA}
     assert frames["pano"].shape == (16, 32, 3)
@@ -130,7 +122,7 @@ def test_rig_cameras_read_and_refuse_stale_frames(tmp_path):
     # OpenCV delivers BGR; the source hands out RGB. The file's pixel (255, 0, 0) is BGR blue.
     np.testing.assert_array_equal(frames["front"][0, 0], [0, 0, 255])
     # The sequences have ended: their newest frames age past a tight bound and are refused.
-    assert _wait(lambda: all(c.grabber.ended for c in local.values()))
+    assert wait_until(lambda: all(c.grabber.ended for c in local.values()))
     time.sleep(0.06)
     rig.max_age = 0.05
     with pytest.raises(faults.StaleDataError, match=r"camera '\w+': newest frame is .* old"):

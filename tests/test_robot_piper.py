@@ -10,18 +10,9 @@ from panovla_jax import embodiment
 from panovla_jax.robot import faults
 from panovla_jax.robot.can_bus import CanConfig, check_interface
 from panovla_jax.robot.piper import MDEG_PER_RAD, PiperArm, PiperArms, PiperConfig
-from tests.robot_sim_devices import SimPiper
+from tests.robot_sim_devices import SimPiper, wait_until
 
 pytest.importorskip("piper_sdk", reason="the 'robot' extra (piper-sdk) is not installed")
-
-
-def _wait(cond, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 @pytest.fixture
@@ -41,7 +32,7 @@ def arm_and_sim():
 
 def test_enable_command_and_feedback(arm_and_sim):
     arm, sim = arm_and_sim
-    assert _wait(lambda: arm.joints() is not None if _fresh(arm) else False)
+    assert wait_until(lambda: arm.joints() is not None if _fresh(arm) else False)
     np.testing.assert_allclose(arm.joints(), embodiment.PIPER_HOME, atol=1e-5)
     arm.enable()
     assert sim.enabled and sim.can_mode and all(arm.enabled())
@@ -51,15 +42,15 @@ def test_enable_command_and_feedback(arm_and_sim):
         time.sleep(embodiment.CONTROL_DT)
     # The frames on the bus carry the targets in 0.001° (0x155..0x157).
     assert sim.target == pytest.approx(list(target * MDEG_PER_RAD), abs=1.0)
-    assert _wait(lambda: np.allclose(arm.joints(), target, atol=1e-4))
+    assert wait_until(lambda: np.allclose(arm.joints(), target, atol=1e-4))
     arm.send_gripper(True)
-    assert _wait(lambda: arm.gripper_opening() < 1e-3)
+    assert wait_until(lambda: arm.gripper_opening() < 1e-3)
     assert arm.gripper_state() == 1.0
     arm.send_gripper(False)
-    assert _wait(lambda: arm.gripper_opening() > 0.069)
+    assert wait_until(lambda: arm.gripper_opening() > 0.069)
     assert arm.gripper_state() == 0.0
     arm.disable()
-    assert _wait(lambda: not sim.enabled)
+    assert wait_until(lambda: not sim.enabled)
 
 
 def _fresh(arm):
@@ -72,7 +63,7 @@ def _fresh(arm):
 
 def test_out_of_range_refused_and_firmware_clip(arm_and_sim):
     arm, sim = arm_and_sim
-    assert _wait(lambda: _fresh(arm))
+    assert wait_until(lambda: _fresh(arm))
     arm.enable()
     before = len(sim.frames(0x155))
     bad = np.array(embodiment.PIPER_HOME)
@@ -85,12 +76,12 @@ def test_out_of_range_refused_and_firmware_clip(arm_and_sim):
     assert len(sim.frames(0x155)) == before  # nothing sent
     # Inside the embodiment, outside the firmware's joint6 range (±2.094): clipped, sent.
     arm.send_joint_targets([0.0, 1.57, -1.3485, 0.0, 0.0, 3.0])
-    assert _wait(lambda: abs(sim.target[5] - 2.09439 * MDEG_PER_RAD) < 1.0)
+    assert wait_until(lambda: abs(sim.target[5] - 2.09439 * MDEG_PER_RAD) < 1.0)
 
 
 def test_bus_loss_refuses_commands(arm_and_sim):
     arm, sim = arm_and_sim
-    assert _wait(lambda: _fresh(arm))
+    assert wait_until(lambda: _fresh(arm))
     arm.enable()
     sim.stop()  # the arm falls silent
     time.sleep(arm.config.feedback_timeout + 0.1)
@@ -118,7 +109,7 @@ def test_enable_times_out_naming_joints():
         with pytest.raises(faults.StaleDataError, match="no joint feedback received"):
             arm.enable()  # nothing on the other end yet
         sim = _StuckPiper(channel)
-        assert _wait(lambda: _fresh(arm))
+        assert wait_until(lambda: _fresh(arm))
         with pytest.raises(faults.RobotFault, match=r"joints \[1, 2, 3, 4, 5, 6\] did not report"):
             arm.enable()
         sim.stop()
@@ -150,7 +141,7 @@ def test_piper_arms_state_layout():
     arms = PiperArms({n: PiperArm(n, cfg) for n, cfg in configs.items()})
     arms.connect()
     try:
-        assert _wait(lambda: all(_fresh(a) for a in arms.arms.values()))
+        assert wait_until(lambda: all(_fresh(a) for a in arms.arms.values()))
         q = arms.joint_state()
         assert q.shape == (12,)
         np.testing.assert_allclose(q[embodiment.STATE.index("left_joint2")], 1.0, atol=1e-5)
@@ -167,7 +158,7 @@ def test_piper_arms_state_layout():
 def test_reconnect_on_the_same_channel(arm_and_sim):
     """A device check, then the run, in one process: the second arm object gets feedback."""
     arm, sim = arm_and_sim
-    assert _wait(lambda: _fresh(arm))
+    assert wait_until(lambda: _fresh(arm))
     arm.close()
     again = PiperArm("left", arm.config)
     again.connect()

@@ -21,16 +21,7 @@ from panovla_jax.robot.ranger import (
     twist_to_motion,
 )
 from panovla_jax.robot.wheels import BaseMode
-from tests.robot_sim_devices import SimRanger
-
-
-def _wait(cond, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
+from tests.robot_sim_devices import SimRanger, wait_until
 
 
 @pytest.fixture
@@ -64,8 +55,8 @@ def _drive(base, twist, seconds):
 )
 def test_mode_selection_command_and_odometry(base_and_sim, twist, mode):
     base, sim = base_and_sim
-    assert _wait(lambda: sim.can_control)  # 0x421 put the base under CAN control
-    assert _wait(lambda: _pose_ok(base))
+    assert wait_until(lambda: sim.can_control)  # 0x421 put the base under CAN control
+    assert wait_until(lambda: _pose_ok(base))
     base.reset_odometry()
     elapsed = _drive(base, twist, 1.0)
     assert sim.mode == mode
@@ -88,11 +79,11 @@ def _pose_ok(base):
 
 def test_watchdog_zeroes_the_twist(base_and_sim):
     base, sim = base_and_sim
-    assert _wait(lambda: _pose_ok(base))
+    assert wait_until(lambda: _pose_ok(base))
     _drive(base, (0.5, 0.0, 0.0), 0.5)
     assert sim.last_command()[1][0] == pytest.approx(0.5)
     t_last = time.monotonic()  # the controller stops sending here
-    assert _wait(lambda: sim.last_command()[1] == (0.0, 0.0, 0.0, 0.0), timeout=1.0)
+    assert wait_until(lambda: sim.last_command()[1] == (0.0, 0.0, 0.0, 0.0), timeout=1.0)
     t_zero = sim.last_command()[0]
     # 3 control periods + a send period + scheduling slack, well before the firmware's own stop.
     assert t_zero - t_last < base.config.watchdog + 0.1
@@ -107,7 +98,7 @@ def test_estop_latches_until_cleared(base_and_sim):
     base, sim = base_and_sim
     _drive(base, (0.4, 0.0, 0.0), 0.4)
     base.estop()
-    assert sim.mode == MODE_PARK or _wait(lambda: sim.mode == MODE_PARK)
+    assert sim.mode == MODE_PARK or wait_until(lambda: sim.mode == MODE_PARK)
     with pytest.raises(faults.EStopError, match="E-stop latched"):
         base.send_velocity(0.4, 0.0, 0.0)
     time.sleep(0.1)
@@ -116,7 +107,7 @@ def test_estop_latches_until_cleared(base_and_sim):
     _drive(base, (0.4, 0.0, 0.0), 0.6)
     assert sim.mode == MODE_DUAL_ACKERMANN and sim.last_command()[1][0] == pytest.approx(0.4)
     sim.vehicle_state = 1  # the base's own E-stop button
-    assert _wait(lambda: base.estop_reason is not None)
+    assert wait_until(lambda: base.estop_reason is not None)
     with pytest.raises(faults.EStopError, match="E-stop pressed"):
         base.send_velocity(0.1, 0.0, 0.0)
     with pytest.raises(faults.EStopError, match="still pressed"):
@@ -141,7 +132,7 @@ def test_bus_loss(base_and_sim):
     with pytest.raises(faults.StaleDataError, match=r"0x221\) is .* old"):
         base.pose()
     base.bus.shutdown()  # the adapter is unplugged
-    assert _wait(lambda: base.bus_error is not None)
+    assert wait_until(lambda: base.bus_error is not None)
     with pytest.raises(faults.BusLostError, match="bus lost"):
         base.send_velocity(0.1, 0.0, 0.0)
 

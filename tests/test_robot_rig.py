@@ -3,71 +3,22 @@ base, image-sequence cameras. One control period end to end, the device check, c
 
 import json
 import time
-import uuid
 
-import cv2
 import numpy as np
 import pytest
 
-from panovla_jax import embodiment, spherical
+from panovla_jax import embodiment
 from panovla_jax.robot import faults
-from panovla_jax.robot.cameras import save_fisheye_calibration
 from panovla_jax.robot.rig import check_devices, load_robot, load_robot_config
-from tests.robot_sim_devices import SimPiper, SimRanger
+from tests.robot_sim_devices import RIG_FEEDBACK_TIMEOUT, simulated_rig, write_rig_config
 
 pytest.importorskip("piper_sdk", reason="the 'robot' extra (piper-sdk) is not installed")
 
 
-def _write_rig(tmp_path):
-    tag = uuid.uuid4().hex[:6]
-    channels = {"left": f"L-{tag}", "right": f"R-{tag}", "base": f"B-{tag}"}
-    lens = {"centre": [31.5, 31.5], "radius": 32.0, "fov_deg": 200.0}
-    save_fisheye_calibration(tmp_path / "fisheye.json", [lens, lens])
-    lenses = spherical.ideal_lenses(64)
-    raw = np.concatenate(
-        [np.rint(127 + 100 * spherical.calibrated_fisheye_rays(le, 64, 64)[0]) for le in lenses], 1
-    ).astype(np.uint8)
-    for name in ("pano", *embodiment.LOCAL_CAMERAS):
-        img = raw if name == "pano" else np.full((48, 64, 3), 80, np.uint8)
-        for i in range(3):
-            cv2.imwrite(str(tmp_path / f"{name}_{i:03d}.png"), img)
-    doc = {
-        "format": "panovla-robot",
-        "version": 1,
-        # Wider feedback bounds than the real devices need: the simulators share 2 loaded cores.
-        "arms": {
-            a: {"channel": channels[a], "interface": "virtual", "feedback_timeout": 0.5}
-            for a in embodiment.ARMS
-        },
-        "base": {"channel": channels["base"], "interface": "virtual", "feedback_timeout": 0.5},
-        "cameras": {
-            "pano": {"sources": ["pano_%03d.png"], "calibration": "fisheye.json"},
-            **{n: {"source": f"{n}_%03d.png"} for n in embodiment.LOCAL_CAMERAS},
-            "pano_height": 16,
-            "image_size": [24, 32],
-            "max_age": 30.0,  # the image sequences end at once; their frames must stay usable
-        },
-    }
-    # OpenCV opens sequences relative to the working directory: give it absolute patterns.
-    doc["cameras"]["pano"]["sources"] = [str(tmp_path / "pano_%03d.png")]
-    for n in embodiment.LOCAL_CAMERAS:
-        doc["cameras"][n]["source"] = str(tmp_path / f"{n}_%03d.png")
-    path = tmp_path / "robot.json"
-    path.write_text(json.dumps(doc))
-    return path, channels
-
-
 @pytest.fixture
 def sims(tmp_path):
-    path, channels = _write_rig(tmp_path)
-    devices = {
-        "left": SimPiper(channels["left"]),
-        "right": SimPiper(channels["right"]),
-        "base": SimRanger(channels["base"]),
-    }
-    yield path, devices
-    for d in devices.values():
-        d.stop()
+    with simulated_rig(tmp_path) as rig:
+        yield rig
 
 
 def test_check_devices_reports_every_device(sims):
@@ -122,7 +73,7 @@ def test_one_control_period_end_to_end(sims):
         assert devices["base"].last_command()[1] == (0.0, 0.0, 0.0, 0.0)
         # A silent arm stops the loop with a fault; the base is stopped by its watchdog.
         devices["left"].stop()
-        time.sleep(0.6)
+        time.sleep(RIG_FEEDBACK_TIMEOUT + 0.1)
         with pytest.raises(faults.StaleDataError, match="left arm"):
             robot.apply(action)
         time.sleep(0.2)
@@ -132,7 +83,7 @@ def test_one_control_period_end_to_end(sims):
 
 
 def test_config_errors_name_file_and_field(tmp_path):
-    path, _ = _write_rig(tmp_path)
+    path, _ = write_rig_config(tmp_path)
     doc = json.loads(path.read_text())
     doc["base"]["watchdgo"] = 0.1
     path.write_text(json.dumps(doc))
