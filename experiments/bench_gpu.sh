@@ -1,6 +1,7 @@
 #!/bin/bash
 # The model benchmarks of issue 9 on one GPU, optimised variants beside the baseline, in one go
-# (about 4 minutes of compiling and timing on an H100 with an empty compilation cache).
+# (about 8 minutes of compiling and timing on an H100 with an empty compilation cache; each
+# command is cut at STEP_TIMEOUT seconds, default 240, so one stall cannot take the whole call).
 #
 #   bash experiments/bench_gpu.sh [RESULTS_DIR]        (from the repository root)
 #
@@ -19,20 +20,23 @@ export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
 FUSED="model.attn_impl=cudnn,model.vision_attn_impl=cudnn"
 LOOPED="model.inference_unroll=false"
 PER_STEP_ADARMS="model.precompute_adarms=false"
-run() { echo "### $*"; python3 -m experiments.bench_model "$@"; }
+FLOW_UNROLL="model.flow_unroll=true"
+SAVEABLE="model.remat_policy=dots_with_no_batch_dims_saveable"
+run() { echo "### $(date -u +%H:%M:%S) $*"; timeout "${STEP_TIMEOUT:-240}" python3 -m experiments.bench_model "$@"; }
 
-# Target 1 (action latency, batch 1, 10 flow steps) and the issue-2 sample figure.
-run --config panovla --modes sample --out "$R/panovla_sample.json" \
-  --variants "fused:$FUSED;default:;per_step_adarms:$PER_STEP_ADARMS;looped:$LOOPED"
-# Target 3 (the paper's recipe, batch 64) and the issue-2 train-step figure.
+# Target 3b (the paper's recipe, batch 64): the einsum baseline, cuDNN attention, and cuDNN with
+# the remat policy that saves the matmul outputs (36 GiB are free at batch 64).
 run --config panovla --batch 64 --steps 3 --modes step --out "$R/panovla_step.json" \
-  --profile "$R/trace_panovla" --variants "fused:$FUSED;base:"
-# Target 2 (pi05, every parameter trainable, batch 32): forward + backward, then the full step.
-run --config pi05 --batch 32 --steps 3 --modes fwdbwd --out "$R/pi05_fwdbwd.json" \
-  --variants "fused:$FUSED;base:" frozen=
-run --config pi05 --batch 32 --steps 3 --modes step --out "$R/pi05_step.json" \
-  --variants "fused:$FUSED" frozen=
-run --config pi05 --modes sample --out "$R/pi05_sample.json" --variants "fused:$FUSED;base:"
+  --variants "base:;fused:$FUSED;fused_saveable:$FUSED,$SAVEABLE"
+# Target 1 (action latency, batch 1, 10 flow steps): cuDNN split by where it runs (Gemma's 32
+# queries over the cache, or SigLIP), and the flow steps unrolled.
+run --config panovla --modes sample --out "$R/panovla_sample.json" \
+  --variants "default:;gemma_cudnn:model.attn_impl=cudnn;siglip_cudnn:model.vision_attn_impl=cudnn;flow_unroll:$FLOW_UNROLL;looped:$LOOPED;per_step_adarms:$PER_STEP_ADARMS"
 # The kernels alone at the model's shapes, with finiteness and agreement checks.
-python3 -m experiments.bench_attention --batch 64 --reps 5 --impls einsum,cudnn \
-  --out "$R/attention.json"
+echo "### $(date -u +%H:%M:%S) bench_attention"
+timeout "${STEP_TIMEOUT:-240}" python3 -m experiments.bench_attention --batch 64 --reps 5 \
+  --impls einsum,cudnn --out "$R/attention.json"
+# Target 2 (pi05, every parameter trainable, batch 32): the full step, then sampling.
+run --config pi05 --modes sample --out "$R/pi05_sample.json" --variants "base:;fused:$FUSED"
+run --config pi05 --batch 32 --steps 3 --modes fwdbwd --out "$R/pi05_fwdbwd.json" \
+  --variants "fused:$FUSED;base:;fused_saveable:$FUSED,$SAVEABLE" frozen=

@@ -145,6 +145,7 @@ FAST_VARIANTS = {
         remat=True,
         remat_policy="dots_with_no_batch_dims_saveable",
         precompute_adarms=True,
+        flow_unroll=True,
     ),
     # The training default: every layer rematerialised.
     "remat saving nothing": dict(remat=True, remat_policy="nothing_saveable"),

@@ -84,6 +84,10 @@ class ModelConfig:
     # flow steps before the loop (they depend on t alone): one batched product per norm
     # instead of a matrix-vector product per layer and step.
     precompute_adarms: bool = True
+    # Sampling unrolls the flow steps too (straight-line code for all of them): the weight
+    # slices and casts a loop body repeats each step are shared, at the price of a compile
+    # about num_steps times larger.
+    flow_unroll: bool = False
     # A continuous state token (π0's design: one Dense projection of the padded state [A] at
     # the end of the prefix) beside π0.5's discretised state in the prompt. Off for the paper's
     # models: a VLM trained from scratch has no ordinal sense of the 256 state-bin tokens, so
@@ -504,7 +508,7 @@ class PanoVLAModel:
             v = self.denoise_step(params, kv_cache, context_mask, x, time, step_mods)
             return x + dt * self._pin_padding(v, x, time)
 
-        return jax.lax.fori_loop(0, num_steps, body, x)
+        return jax.lax.fori_loop(0, num_steps, body, x, unroll=num_steps if cfg.flow_unroll else 1)
 
     def sample_actions_uncached(
         self, params: dict, rng: jax.Array, observation: Observation, num_steps: int = 10
