@@ -29,6 +29,9 @@ from panovla_jax import embodiment
 # Episodes written by the simulator carry the reset key of their env (per frame, identical):
 # jax.random.key_data of the key, uint32 [2].
 RESET_KEY_EXTRA = "sim_reset_key"
+# Episodes collected with action noise (DART) record the expert's command as the action and
+# what the env executed in this extra [t, 17]; replaying reproduces the episode only from it.
+EXECUTED_ACTION_EXTRA = "executed_action"
 
 
 def reset_key_data(episode: Episode, where: str = "episode") -> np.ndarray:
@@ -45,8 +48,9 @@ def reset_key_data(episode: Episode, where: str = "episode") -> np.ndarray:
 class ReplayPolicy:
     """n recorded episodes, replayed open loop through the model-side action transforms.
 
-    Each call returns, for env i, the recorded actions t .. t+H-1 of episode i (the last one
-    repeated past the end), where t counts the control steps executed so far
+    Each call returns, for env i, the recorded actions t .. t+H-1 of episode i (the executed
+    ones, :data:`EXECUTED_ACTION_EXTRA`, where the episode has them; the last one repeated
+    past the end), where t counts the control steps executed so far
     (``steps_per_chunk`` per call, as the rollout executes them). The chunk is made relative
     to the state the env reports now, normalised with the policy's norm stats, padded to
     ``model_action_dim`` and turned back by :class:`OutputTransform`, as a model's output is.
@@ -65,7 +69,9 @@ class ReplayPolicy:
             raise ValueError("ReplayPolicy needs at least one episode")
         if not 1 <= steps_per_chunk <= horizon:
             raise ValueError(f"steps_per_chunk must be in [1, {horizon}], got {steps_per_chunk}")
-        self.actions = [np.asarray(e.action, np.float32) for e in episodes]
+        self.actions = [
+            np.asarray(e.extras.get(EXECUTED_ACTION_EXTRA, e.action), np.float32) for e in episodes
+        ]
         self.norm_stats = norm_stats
         self.horizon = horizon
         self.steps_per_chunk = steps_per_chunk

@@ -30,14 +30,14 @@ import numpy as np
 from tqdm import tqdm
 
 from data_pipeline.manifest import DatasetError
-from data_pipeline.replay import RESET_KEY_EXTRA
+from data_pipeline.replay import EXECUTED_ACTION_EXTRA, RESET_KEY_EXTRA
 from data_pipeline.schema import Episode
 from data_pipeline.transforms import PRIVILEGED_EXTRA
 from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
 from sim.cameras import Cameras, frame_poses
 from sim.env import FISHEYE_CAMERA, MujocoEnv
-from sim.experts import ArmIK, make_expert, run_episode
+from sim.experts import ActionNoise, ArmIK, make_expert, run_episode
 from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
 
@@ -61,6 +61,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="also store the raw dual-fisheye pair per frame (extra pano_fisheye; fisheye source)",
     )  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (25 Hz steps)")
+    p.add_argument(
+        "--action-noise", default=None, metavar="ARM,LINEAR,ANGULAR",
+        help="DART: execute the expert's commands plus Gaussian noise of these stds (rad, m/s, "
+        "rad/s; e.g. 0.02,0.05,0.2), record the expert's own; the executed commands go to the "
+        f"extra {EXECUTED_ACTION_EXTRA!r}",
+    )  # fmt: skip
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100")
@@ -88,8 +94,10 @@ class Collector:
     def __init__(
         self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
         pano_source: str = "direct", keep_fisheye: bool = False,
+        noise: ActionNoise | None = None,
     ):  # fmt: skip
         self.task = get_task(task_name)
+        self.noise = noise
         self.env = MujocoEnv(task_name, max_steps=max_steps)
         self.expert = make_expert(self.env, ArmIK())
         self.cameras = Cameras(
@@ -98,10 +106,13 @@ class Collector:
         )  # fmt: skip
 
     def attempt(self, key, setting: str) -> dict:
-        """One expert rollout (``run_episode``'s record, with the poses of every frame)."""
+        """One expert rollout (``run_episode``'s record, with the poses of every frame); the
+        action noise, if any, is drawn from a generator seeded by the reset key."""
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(key), np.uint32))
         return run_episode(
             self.env, self.expert, key, setting=setting, record=True,
             frame_hook=lambda env: (frame_poses(env.data), env.privileged_state()),
+            noise=self.noise, noise_rng=rng,
         )  # fmt: skip
 
     def episode(self, rollout: dict, setting: str, key) -> Episode:
@@ -138,12 +149,18 @@ class Collector:
                 RESET_KEY_EXTRA: np.tile(np.asarray(jax.random.key_data(key), np.uint32), (t, 1)),
                 # The raw dual-fisheye pair [t, 2, S, S, 3] the ERP was stitched from.
                 **({FISHEYE_CAMERA: np.stack(fisheye)} if fisheye else {}),
+                **({EXECUTED_ACTION_EXTRA: rollout["executed"]} if "executed" in rollout else {}),
             },
         )
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    try:
+        noise = ActionNoise.parse(args.action_noise) if args.action_noise else None
+    except ValueError as e:
+        print(f"error: --action-noise: {e}", file=sys.stderr)
+        return 2
     collector = Collector(
         args.task,
         image_size=args.image_size,
@@ -151,6 +168,7 @@ def main(argv=None) -> int:
         max_steps=args.max_steps,
         pano_source=args.pano_source,
         keep_fisheye=args.keep_fisheye,
+        noise=noise,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

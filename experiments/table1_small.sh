@@ -1,50 +1,83 @@
 #!/bin/bash
-# Table I's Move Pen comparison at the `small` tier (≈ 6-9 M parameters, 56² local views, a
-# 64×128 ERP), sized for one 10-minute call on one GPU: collect the scripted-expert episodes,
-# fit the prompt vocabulary and norm stats, then per method train `small_<method>_move_pen` from
-# scratch and evaluate it in closed loop (plain-MuJoCo twins, cameras and policy on the GPU).
-# Methods run in order until DEADLINE seconds would be passed (estimated from the previous
-# method's duration); finished methods' results stay. `priv` is the privileged-state pi05
-# (object positions in the state's padding), the check that the learner itself works.
+# Table I's Move Pen comparison on one GPU, sized for one 10-minute device call: collect the
+# scripted-expert episodes (with DART action noise unless NOISE is empty), fit the prompt
+# vocabulary and norm stats, train every method at once (one process each, sharing the card:
+# models this small leave a GPU mostly idle, so concurrent runs cost little more than one), then
+# evaluate each in closed loop (plain-MuJoCo twins, cameras and policy on the GPU) unless EVAL=0.
+# `priv` is the privileged-state pi05 (object positions in the state's padding): the check that
+# the learner itself works. TIER picks the recipe: `small` (≈ 6-9 M parameters, 56² local
+# views, 64×128 ERP) or `cpu` (the 2-core CPU recipe, 28² views, 16×32 ERP, here for more steps
+# than a CPU gives). With PACK=DIR each run directory (assets, latest checkpoint) is packed into
+# DIR/<method>.tar.gz, one file per method, to bring back from a machine that keeps no disk.
 #
 #   bash experiments/table1_small.sh [OUT_DIR]
-#   EPISODES=60 STEPS=3000 TRIALS=15 DEADLINE=540 METHODS="priv pi05 panovla" bash ...
+#   TIER=cpu STEPS=12000 EVAL=0 PACK=$OUT METHODS="priv panovla" bash ... /tmp/t1
 set -uo pipefail
 D=${1:-runs/table1_small}
+TIER=${TIER:-small}
 EPISODES=${EPISODES:-60}
 STEPS=${STEPS:-3000}
 TRIALS=${TRIALS:-15}
-DEADLINE=${DEADLINE:-540}
+NOISE=${NOISE-0.02,0.05,0.3}
+EVAL=${EVAL:-1}
+TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-420}
+SAVE_EVERY=${SAVE_EVERY:-$(( (STEPS + 3) / 4 ))}  # a run cut at TRAIN_TIMEOUT keeps its last save
 METHODS=${METHODS:-priv pi05 panovla pi05_pano pi05_stacked_pano}
 PY=${PY:-python3}
+case "$TIER" in
+  small) IMAGE=56 PANO_H=64 ;;
+  cpu) IMAGE=28 PANO_H=16 ;;
+  *) echo "TIER must be small or cpu, got $TIER" >&2; exit 2 ;;
+esac
 mkdir -p "$D"
 T0=$(date +%s)
 step() { echo "### $(( $(date +%s) - T0 )) s: $*"; }
 
-step "collect $EPISODES Move Pen episodes"
+noise=()
+if [ -n "$NOISE" ]; then noise=(--action-noise "$NOISE"); fi
+step "collect $EPISODES Move Pen episodes at ${IMAGE}² / ERP ${PANO_H}, action noise '${NOISE}'"
 $PY -m experiments.collect --task move_pen --episodes "$EPISODES" --out "$D/data" \
-  --image-size 56 --pano-height 64 --seed 0 || exit 1
+  --image-size "$IMAGE" --pano-height "$PANO_H" --seed 0 "${noise[@]}" >"$D/collect.log" 2>&1 \
+  || { tail -5 "$D/collect.log"; exit 1; }
+tail -6 "$D/collect.log"
 $PY -m data_pipeline.prompt_vocab "$D/data" || exit 1
 $PY -m data_pipeline.stats "$D/data" || exit 1
 
-last=0
+n=$(wc -w <<<"$METHODS")
+# Each process may take its share of the card's memory (JAX preallocates 75% by default).
+export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))")
+pids=()
 for m in $METHODS; do
-  now=$(( $(date +%s) - T0 ))
-  if (( now + last > DEADLINE )); then
-    step "skip $m: $now s used, the last method took $last s, deadline $DEADLINE s"
-    continue
-  fi
-  start=$(date +%s)
   cfg=$m extra=()
   if [ "$m" = priv ]; then cfg=pi05 extra=(data.privileged_state=true); fi
-  step "train small_${cfg}_move_pen ($m) for $STEPS steps"
-  $PY -m experiments.train --config "small_${cfg}_move_pen" --no-progress "data.dataset=$D/data" \
-    "num_train_steps=$STEPS" "optimizer.decay_steps=$STEPS" "save_every=$STEPS" \
-    "checkpoint_dir=$D/$m" "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" \
-    || { step "train $m failed"; continue; }
-  step "closed loop $m: $TRIALS trials per setting"
-  $PY -m experiments.evaluate --checkpoint "$D/$m" --task move_pen --trials "$TRIALS" \
-    --envs "$TRIALS" --backend twin --video-envs 0 --out "$D/eval_$m" || step "eval $m failed"
-  last=$(( $(date +%s) - start ))
+  step "train ${TIER}_${cfg}_move_pen ($m) for $STEPS steps (log $D/train_$m.log)"
+  timeout "$TRAIN_TIMEOUT" $PY -m experiments.train --config "${TIER}_${cfg}_move_pen" \
+    --no-progress "data.dataset=$D/data" "model.pano_size=$PANO_H,$((2 * PANO_H))" \
+    "num_train_steps=$STEPS" "optimizer.decay_steps=$STEPS" "save_every=$SAVE_EVERY" \
+    "checkpoint_dir=$D/$m" "data.num_workers=${WORKERS:-2}" overwrite=true "${extra[@]}" \
+    >"$D/train_$m.log" 2>&1 &
+  pids+=($!)
+done
+i=0
+for m in $METHODS; do
+  if wait "${pids[$i]}"; then step "train $m done: $(grep '"step"' "$D/train_$m.log" | tail -1)"
+  else step "train $m failed or timed out:"; tail -3 "$D/train_$m.log"; fi
+  i=$((i + 1))
+done
+
+for m in $METHODS; do
+  [ -d "$D/$m/checkpoints" ] || continue
+  if [ "$EVAL" = 1 ]; then
+    step "closed loop $m: $TRIALS trials per setting"
+    $PY -m experiments.evaluate --checkpoint "$D/$m" --task move_pen --trials "$TRIALS" \
+      --envs "$TRIALS" --backend twin --video-envs 0 --out "$D/eval_$m" 2>&1 | grep -v -i warn \
+      | tail -4 || step "eval $m failed"
+  fi
+  if [ -n "${PACK:-}" ]; then
+    mkdir -p "$PACK"
+    last=$(ls "$D/$m/checkpoints" | sort -n | tail -1)
+    tar -czf "$PACK/$m.tar.gz" -C "$D" "$m/assets" "$m/run.json" "$m/metrics.jsonl" \
+      "$m/checkpoints/$last" && step "packed $m (step $last): $(du -h "$PACK/$m.tar.gz" | cut -f1)"
+  fi
 done
 step done

@@ -27,6 +27,7 @@ randomised layouts. Shapes: actions are [17] float32 in ``embodiment.ACTION`` la
 from __future__ import annotations
 
 import abc
+import dataclasses
 from collections.abc import Iterator
 
 import mink
@@ -44,6 +45,50 @@ ARM_MOUNT_Y = {arm: robot_mjcf.ARM_MOUNT_POS[arm][1] for arm in embodiment.ARMS}
 REACH_X = 0.52
 # Per-step cap of an arm joint target change: the embodiment's joint speed limit.
 MAX_JOINT_STEP = embodiment.PIPER_JOINT_VELOCITY_LIMIT * DT
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionNoise:
+    """Gaussian noise added to the expert's commands before the env executes them (DART,
+    Laskey et al. 2017): the recorded action stays the expert's own, so the data show the
+    expert's corrections from the states its perturbed execution reaches, the states a learned
+    policy's small errors lead to. Grippers are never perturbed."""
+
+    arm: float = 0.0  # rad, per-step std of each arm joint target
+    base_linear: float = 0.0  # m/s, per-step std of v_x and v_y
+    base_angular: float = 0.0  # rad/s, per-step std of ω
+
+    def __post_init__(self):
+        for name in ("arm", "base_linear", "base_angular"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"action noise {name} must be >= 0, got {getattr(self, name)}")
+
+    @classmethod
+    def parse(cls, text: str) -> ActionNoise:
+        """``"ARM,LINEAR,ANGULAR"`` (e.g. ``"0.02,0.05,0.2"``) → ActionNoise."""
+        parts = text.split(",")
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            values = []
+        if len(values) != 3:
+            raise ValueError(
+                f"action noise must be three numbers ARM,LINEAR,ANGULAR (rad, m/s, rad/s), "
+                f"got {text!r}"
+            )
+        return cls(*values)
+
+    @property
+    def active(self) -> bool:
+        return self.arm > 0 or self.base_linear > 0 or self.base_angular > 0
+
+    def sigma(self) -> np.ndarray:
+        """Per-dimension std [17] in the action layout."""
+        out = np.zeros(embodiment.ACTION_DIM)
+        out[embodiment.ACTION.arm] = self.arm
+        base = embodiment.ACTION.base
+        out[base] = (self.base_linear, self.base_linear, self.base_angular)
+        return out
 
 
 def wrap(angle):
@@ -512,6 +557,8 @@ def run_episode(
     setting: str | None = None,
     record: bool = False,
     frame_hook=None,
+    noise: ActionNoise | None = None,
+    noise_rng: np.random.Generator | None = None,
 ) -> dict:
     """Reset ``env`` from ``key`` (in ``setting``, if given), roll the expert out until success
     or ``max_steps``.
@@ -524,30 +571,46 @@ def run_episode(
     "frames": ``frame_hook(env)`` of each frame (e.g. the poses a renderer needs) when a hook is
     given. A recorded action's base part is the twist the base executes for it (the selected
     mode's executable twist), not the expert's raw command.
+
+    With ``noise`` (drawn from ``noise_rng``), the env executes the expert's command plus
+    noise; "actions" stay the expert's command and, with ``record``, "executed" [t, 17] holds
+    the command the env was given (raw: the base part before mode selection, which a replay
+    must repeat to select the same modes).
     """
     obs = env.reset(key, setting)
     expert.reset()
-    states, actions, frames, modes, moving = [], [], [], [], []
+    states, actions, executed, frames, modes, moving = [], [], [], [], [], []
+    sigma = noise.sigma() if noise is not None and noise.active else None
+    if sigma is not None and noise_rng is None:
+        raise ValueError("run_episode with action noise needs noise_rng")
 
-    def keep(action):
+    def as_recorded(action):
+        out = np.array(action, np.float32)
+        out[embodiment.ACTION.base] = env.preview_base(action[embodiment.ACTION.base])
+        return out
+
+    def keep(action, command):
         states.append(obs["state"])
-        executed = np.array(action, np.float32)
-        executed[embodiment.ACTION.base] = env.preview_base(action[embodiment.ACTION.base])
-        actions.append(executed)
+        actions.append(as_recorded(action))
+        executed.append(np.array(command, np.float32))
         if frame_hook is not None:
             frames.append(frame_hook(env))
 
     while not env.done:
         action = expert.act()
+        command = action
+        if sigma is not None:  # float32, as recorded, so that a replay gives the env the same
+            command = (action + noise_rng.normal(size=action.shape) * sigma).astype(np.float32)
         if record:
-            keep(action)
-        obs = env.step(action)
+            keep(action, command)
+        obs = env.step(command)
         modes.append(env.info["base_mode_index"])
         moving.append(bool(np.any(env.info["base_twist"] != 0.0)))
         if expert.finished and not env.success:
             break
     if record:
-        keep(expert.act())
+        last = expert.act()
+        keep(last, last)
     out = {
         "success": env.success,
         "steps": env.t,
@@ -563,6 +626,8 @@ def run_episode(
             actions=np.asarray(actions, np.float32),
             frames=frames,
         )
+        if sigma is not None:
+            out["executed"] = np.asarray(executed, np.float32)
     return out
 
 

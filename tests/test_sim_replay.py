@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 from data_pipeline import Dataset
-from data_pipeline.replay import ReplayPolicy, reset_key_data
+from data_pipeline.replay import EXECUTED_ACTION_EXTRA, ReplayPolicy, reset_key_data
 from data_pipeline.stats import compute_norm_stats
 from experiments import collect
+from panovla_jax import embodiment
+from sim.env import MujocoEnv
 from sim.twin_rollout import TwinClosedLoop
 
 
@@ -52,3 +54,46 @@ def test_replay_names_a_missing_reset_key(move_pen_episodes):
     stripped = type(ep)(**{**ep.__dict__, "extras": {}})
     with pytest.raises(ValueError, match="sim_reset_key"):
         reset_key_data(stripped, "episode 0")
+
+
+def test_dart_episodes_record_the_expert_and_replay_what_was_executed(tmp_path):
+    """Collection with action noise: the env executed the noisy commands (kept in an extra),
+    the recorded actions are the expert's own, stepping the env with the executed ones
+    reproduces the recorded states, and they succeed through the evaluator's action path."""
+    root = tmp_path / "dart"
+    rc = collect.main(
+        ["--task", "move_pen", "--episodes", "1", "--out", str(root), "--image-size", "8",
+         "--pano-height", "8", "--action-noise", "0.02,0.05,0.3"]
+    )  # fmt: skip
+    assert rc == 0
+    ds = Dataset(root)
+    ep = ds.episode(0)
+    executed = ep.extras[EXECUTED_ACTION_EXTRA]
+    assert executed.shape == ep.action.shape
+    arm = embodiment.ACTION.arm
+    gap = np.abs(executed[:, arm] - ep.action[:, arm])
+    assert 0.005 < gap.mean() < 0.05  # perturbed by about the requested 0.02 rad
+    np.testing.assert_array_equal(executed[:, embodiment.ACTION.gripper],
+                                  ep.action[:, embodiment.ACTION.gripper])  # fmt: skip
+    norm_stats = compute_norm_stats(ds, action_horizon=16, progress=False)
+    loop = TwinClosedLoop("move_pen", num_envs=1, image_size=8, pano_height=8)
+    policy = ReplayPolicy([ep], norm_stats, horizon=16, steps_per_chunk=8)
+    res = loop.run_from(
+        policy, [jax.random.wrap_key_data(reset_key_data(ep))], [ep.spatial_setting]
+    )
+    assert res.success.all()
+    env = MujocoEnv("move_pen")
+    env.reset(jax.random.wrap_key_data(reset_key_data(ep)), ep.spatial_setting)
+    for t in range(len(executed) - 1):
+        np.testing.assert_allclose(env.obs()["state"], ep.state[t], atol=1e-5)
+        env.step(executed[t])
+
+
+def test_collect_names_a_malformed_action_noise(tmp_path, capsys):
+    rc = collect.main(
+        ["--task", "move_pen", "--episodes", "1", "--out", str(tmp_path / "d"),
+         "--action-noise", "0.02,fast"]
+    )  # fmt: skip
+    assert rc == 2
+    assert "--action-noise" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
