@@ -570,7 +570,8 @@ def run_episode(
     then the final observation, whose action is the expert's next (hold) command), and
     "frames": ``frame_hook(env)`` of each frame (e.g. the poses a renderer needs) when a hook is
     given. A recorded action's base part is the twist the base executes for it (the selected
-    mode's executable twist), not the expert's raw command.
+    mode's executable twist), not the expert's raw command; with noise, the expert's command
+    clipped to the base limits (the mode was chosen for the noisy command, not the expert's).
 
     With ``noise`` (drawn from ``noise_rng``), the env executes the expert's command plus
     noise; "actions" stay the expert's command and, with ``record``, "executed" [t, 17] holds
@@ -586,7 +587,16 @@ def run_episode(
 
     def as_recorded(action):
         out = np.array(action, np.float32)
-        out[embodiment.ACTION.base] = env.preview_base(action[embodiment.ACTION.base])
+        base = embodiment.ACTION.base
+        if sigma is None:
+            out[base] = env.preview_base(action[base])
+        else:
+            # The mode the noise made the base select is no part of the expert's intent (its
+            # clean spin previewed in a noise-chosen crab would record ω = 0): the label is the
+            # expert's own twist, clipped to the base's limits as the env clips it.
+            out[base] = np.clip(
+                action[base], embodiment.ACTION_LOWER[base], embodiment.ACTION_UPPER[base]
+            )
         return out
 
     def keep(action, command):
