@@ -68,13 +68,16 @@ def _debug(method: str, name: str | None = None) -> TrainConfig:
 
 # The CPU recipe (experiments/RESULTS.md): the tiny geometry with a wider action expert, the
 # 32-step chunk, room for the whole prompt (~110 tokens with the 17 state bins) and a continuous
-# state token (a VLM trained from scratch has no ordinal sense of the 256 bin tokens).
+# state token (a VLM trained from scratch has no ordinal sense of the 256 bin tokens), and the
+# state added to the action tokens (the prefix token alone reaches the action expert through
+# one 16-wide key/value head per layer).
 CPU_MODEL = dataclasses.replace(
     TINY_MODEL,
     action_expert_variant="mini_action",
     action_horizon=32,
     max_token_len=128,
     state_token=True,
+    state_to_actions=True,
 )
 
 # The `small` tier (≈ 6-9 M parameters): minutes on one GPU, the reduced-size closed-loop runs.
@@ -94,6 +97,7 @@ SMALL_MODEL = ModelConfig(
     dtype="float32",
     remat=False,
     state_token=True,
+    state_to_actions=True,
 )
 
 

@@ -36,10 +36,15 @@ def test_every_method_computes_a_loss_and_samples(method_model):
     assert ("pano_encoder" in params) == (cfg.method == "panovla")
 
 
-def test_kv_cached_sampling_equals_full_recompute():
-    model = PanoVLAModel(TINY)
-    params = model.init(jax.random.key(0), batch_size=2)
-    obs = TINY.fake_observation(2)
+@pytest.mark.parametrize(
+    "state_input", [{}, {"state_token": True, "state_to_actions": True}], ids=["prompt", "tokens"]
+)
+def test_kv_cached_sampling_equals_full_recompute(state_input):
+    cfg = dataclasses.replace(TINY, **state_input)
+    model = PanoVLAModel(cfg)
+    params = _perturbed(model.init(jax.random.key(0), batch_size=2))
+    obs = cfg.fake_observation(2)
+    obs = obs.replace(state=jax.random.normal(jax.random.key(5), obs.state.shape))
     # Some padding in the prompt and a masked camera, so masks matter.
     obs = obs.replace(image_masks={**obs.image_masks, "left_wrist": jnp.array([True, False])})
     cached = jax.jit(model.sample_actions, static_argnums=3)(params, jax.random.key(3), obs, 4)
@@ -47,6 +52,12 @@ def test_kv_cached_sampling_equals_full_recompute():
         params, jax.random.key(3), obs, 4
     )
     np.testing.assert_allclose(np.asarray(cached), np.asarray(full), atol=2e-5, rtol=1e-5)
+    if state_input:  # and the sampled chunk depends on the state through both inputs
+        moved = obs.replace(state=obs.state + 1.0)
+        other = jax.jit(model.sample_actions, static_argnums=3)(
+            params, jax.random.key(3), moved, 4
+        )
+        assert float(jnp.abs(other - cached).max()) > 1e-3
 
 
 def _perturbed(params, scale=0.05):

@@ -94,6 +94,12 @@ class ModelConfig:
     # CPU-size models read the state through this token (experiments/RESULTS.md), and the
     # privileged-state diagnostic feeds object poses through the state's padding dims.
     state_token: bool = False
+    # The padded state [A], projected to the action expert's width, added to every action
+    # token (as π0 gives its action expert the state token in the suffix). The prefix's state
+    # token reaches the action expert only through the VLM's attention, one key/value head of
+    # head_dim per layer (16 wide at the CPU size): too narrow a channel for the precision a
+    # closed-loop approach needs (experiments/RESULTS.md). Off for the paper's models.
+    state_to_actions: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -224,6 +230,8 @@ class PanoVLA(nn.Module):
         self.time_mlp_out = nn.Dense(action_width)
         if cfg.state_token:
             self.state_proj = nn.Dense(experts[0].width)
+        if cfg.state_to_actions:
+            self.state_action_proj = nn.Dense(action_width)
         if cfg.pano_features == "ours":
             self.pano_encoder = pano_encoder.PanoEncoder(
                 pano_encoder.get_config(cfg.pano_encoder_variant)
@@ -296,15 +304,21 @@ class PanoVLA(nn.Module):
         ar_mask = jnp.arange(n) == 0
         return tokens, input_mask, ar_mask
 
-    def embed_suffix_tokens(self, noisy_actions: jax.Array):
-        """x_t [b, H, A] → tokens [b, H, d_act], input_mask [b, H], ar_mask [H]."""
+    def embed_suffix_tokens(self, noisy_actions: jax.Array, state: jax.Array | None = None):
+        """x_t [b, H, A] (and the padded state [b, A] with ``state_to_actions``) → tokens
+        [b, H, d_act], input_mask [b, H], ar_mask [H]."""
         tokens = self.action_in_proj(noisy_actions)
+        if self.config.state_to_actions:
+            if state is None:
+                raise ValueError("a model with state_to_actions needs the state in its suffix")
+            tokens = tokens + self.state_action_proj(state)[:, None, :]
         b, h = noisy_actions.shape[:2]
         return tokens, jnp.ones((b, h), bool), jnp.arange(h) == 0
 
-    def embed_suffix(self, noisy_actions: jax.Array, time: jax.Array):
-        """x_t [b, H, A], t [b] → tokens [b, H, d_act], input_mask, ar_mask [H], cond [b, d_act]."""
-        tokens, input_mask, ar_mask = self.embed_suffix_tokens(noisy_actions)
+    def embed_suffix(self, noisy_actions: jax.Array, time: jax.Array, state=None):
+        """x_t [b, H, A], t [b], state [b, A] or None → tokens [b, H, d_act], input_mask,
+        ar_mask [H], cond [b, d_act]."""
+        tokens, input_mask, ar_mask = self.embed_suffix_tokens(noisy_actions, state)
         return tokens, input_mask, ar_mask, self.time_condition(time)
 
     def time_condition(self, time: jax.Array) -> jax.Array:
@@ -333,7 +347,7 @@ class PanoVLA(nn.Module):
         """One pass over every block (training): predicted velocity [b, H, A]."""
         dtype = jnp.dtype(self.config.dtype)
         prefix, prefix_mask, prefix_ar = self.embed_prefix(obs)
-        suffix, suffix_mask, suffix_ar, cond = self.embed_suffix(noisy_actions, time)
+        suffix, suffix_mask, suffix_ar, cond = self.embed_suffix(noisy_actions, time, obs.state)
         blocks = [(prefix, prefix_mask, prefix_ar)]
         if self.config.uses_pano_expert:
             blocks.append(self.embed_pano(obs))
@@ -456,20 +470,23 @@ class PanoVLAModel:
 
         return nn.apply(run, self.inference_module)({"params": params})
 
-    def denoise_step(self, params, kv_cache, context_mask, x_t, time, modulations=None):
+    def denoise_step(
+        self, params, kv_cache, context_mask, x_t, time, modulations=None, state=None
+    ):
         """Velocity [b, H, A] at x_t, t [b], running the action expert alone on the cache.
 
         modulations: the action expert's modulations at this t ([l, b, m] per layer norm,
         [b, m] final; a step of `flow_modulations`), or None to compute them from t here.
+        state: the observation's padded state [b, A] (read only with ``state_to_actions``).
         """
         dtype = jnp.dtype(self.config.dtype)
         n_experts = 2 + self.config.uses_pano_expert
 
         def run(mdl: PanoVLA):
             if modulations is None:
-                suffix, suffix_mask, suffix_ar, cond = mdl.embed_suffix(x_t, time)
+                suffix, suffix_mask, suffix_ar, cond = mdl.embed_suffix(x_t, time, state)
             else:  # the condition is folded into the modulations
-                suffix, suffix_mask, suffix_ar = mdl.embed_suffix_tokens(x_t)
+                suffix, suffix_mask, suffix_ar = mdl.embed_suffix_tokens(x_t, state)
                 cond = None
             h = suffix.shape[1]
             # Suffix tokens see every real context token and their own block.
@@ -505,7 +522,9 @@ class PanoVLAModel:
             step_mods = None
             if mods is not None:
                 step_mods = {k: (m[i] if k == "final_norm" else m[:, i]) for k, m in mods.items()}
-            v = self.denoise_step(params, kv_cache, context_mask, x, time, step_mods)
+            v = self.denoise_step(
+                params, kv_cache, context_mask, x, time, step_mods, observation.state
+            )
             return x + dt * self._pin_padding(v, x, time)
 
         return jax.lax.fori_loop(0, num_steps, body, x, unroll=num_steps if cfg.flow_unroll else 1)
