@@ -54,9 +54,7 @@ def test_kv_cached_sampling_equals_full_recompute(state_input):
     np.testing.assert_allclose(np.asarray(cached), np.asarray(full), atol=2e-5, rtol=1e-5)
     if state_input:  # and the sampled chunk depends on the state through both inputs
         moved = obs.replace(state=obs.state + 1.0)
-        other = jax.jit(model.sample_actions, static_argnums=3)(
-            params, jax.random.key(3), moved, 4
-        )
+        other = jax.jit(model.sample_actions, static_argnums=3)(params, jax.random.key(3), moved, 4)
         assert float(jnp.abs(other - cached).max()) > 1e-3
 
 

@@ -470,9 +470,7 @@ class PanoVLAModel:
 
         return nn.apply(run, self.inference_module)({"params": params})
 
-    def denoise_step(
-        self, params, kv_cache, context_mask, x_t, time, modulations=None, state=None
-    ):
+    def denoise_step(self, params, kv_cache, context_mask, x_t, time, modulations=None, state=None):
         """Velocity [b, H, A] at x_t, t [b], running the action expert alone on the cache.
 
         modulations: the action expert's modulations at this t ([l, b, m] per layer norm,
