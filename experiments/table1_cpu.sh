@@ -1,9 +1,9 @@
 #!/bin/bash
 # The four-method Move Pen comparison of Table I at the size a 2-core CPU trains: the CPU recipe
-# (`cpu_<method>_move_pen`: the tiny geometry with a 128-wide action expert, a continuous state
-# token, a decaying learning rate; ≈ 0.85 M parameters, nothing frozen, all trained from scratch)
-# on the same scripted-expert episodes for the same steps and seed, 28² local views and a 16×32
-# ERP unless PANO_H says otherwise. Closed loop in the plain-MuJoCo twin under the paper's
+# (`cpu_<method>_move_pen`: the tiny geometry with a 128-wide action expert, the state as a
+# prefix token and on every action token, a decaying learning rate; ≈ 0.85 M parameters, nothing
+# frozen, all trained from scratch) on the same scripted-expert episodes for the same steps and
+# seed, 28² local views and a 16×32 ERP unless PANO_H says otherwise. Closed loop in the plain-MuJoCo twin under the paper's
 # protocol (15 trials per task), offline figures on held-out episodes. `priv` adds the
 # privileged-state pi05 (object positions in the state's padding): the learner's own ceiling.
 #
