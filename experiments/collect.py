@@ -64,7 +64,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--action-noise", default=None, metavar="ARM,LINEAR,ANGULAR",
         help="DART: execute the expert's commands plus Gaussian noise of these stds (rad, m/s, "
-        "rad/s; e.g. 0.02,0.05,0.2), record the expert's own; the executed commands go to the "
+        "rad/s; e.g. 0.02,0.02,0.1), record the expert's own; the executed commands go to the "
         f"extra {EXECUTED_ACTION_EXTRA!r}",
     )  # fmt: skip
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")

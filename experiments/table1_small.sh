@@ -12,6 +12,7 @@
 #
 #   bash experiments/table1_small.sh [OUT_DIR]
 #   TIER=cpu STEPS=12000 EVAL=0 PACK=$OUT METHODS="priv panovla" bash ... /tmp/t1
+#   TIER=cpu PANO_H=64 GRID=4,8 bash ...        (the CPU recipe with a 64x128 ERP)
 set -uo pipefail
 D=${1:-runs/table1_small}
 TIER=${TIER:-small}
@@ -25,10 +26,16 @@ SAVE_EVERY=${SAVE_EVERY:-$(( (STEPS + 3) / 4 ))}  # a run cut at TRAIN_TIMEOUT k
 METHODS=${METHODS:-priv pi05 panovla pi05_pano pi05_stacked_pano}
 PY=${PY:-python3}
 case "$TIER" in
-  small) IMAGE=56 PANO_H=64 ;;
-  cpu) IMAGE=28 PANO_H=16 ;;
+  small) tier_image=56 tier_pano=64 tier_grid=4,8 ;;
+  cpu) tier_image=28 tier_pano=16 tier_grid=2,4 ;;
   *) echo "TIER must be small or cpu, got $TIER" >&2; exit 2 ;;
 esac
+# IMAGE (local views' side), PANO_H (ERP height) and GRID (the panorama adapter's pooled
+# rows,cols) override the tier's; EXTRA adds overrides to every run (space-separated).
+IMAGE=${IMAGE:-$tier_image}
+PANO_H=${PANO_H:-$tier_pano}
+GRID=${GRID:-$tier_grid}
+read -r -a extra_all <<<"${EXTRA:-}"
 mkdir -p "$D"
 T0=$(date +%s)
 step() { echo "### $(( $(date +%s) - T0 )) s: $*"; }
@@ -56,8 +63,9 @@ for m in $METHODS; do
   step "train ${TIER}_${cfg}_move_pen ($m) for $STEPS steps (log $D/train_$m.log)"
   timeout "$TRAIN_TIMEOUT" $PY -m experiments.train --config "${TIER}_${cfg}_move_pen" \
     --no-progress "data.dataset=$D/data" "model.pano_size=$PANO_H,$((2 * PANO_H))" \
-    "num_train_steps=$STEPS" "optimizer.decay_steps=$STEPS" "save_every=$SAVE_EVERY" \
-    "checkpoint_dir=$D/$m" "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" \
+    "model.image_size=$IMAGE,$IMAGE" "model.pano_token_grid=$GRID" "num_train_steps=$STEPS" \
+    "optimizer.decay_steps=$STEPS" "save_every=$SAVE_EVERY" "checkpoint_dir=$D/$m" \
+    "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" "${extra_all[@]}" \
     >"$D/train_$m.log" 2>&1 &
   pids+=($!)
 done

@@ -65,7 +65,7 @@ class ActionNoise:
 
     @classmethod
     def parse(cls, text: str) -> ActionNoise:
-        """``"ARM,LINEAR,ANGULAR"`` (e.g. ``"0.02,0.05,0.2"``) → ActionNoise."""
+        """``"ARM,LINEAR,ANGULAR"`` (e.g. ``"0.02,0.02,0.1"``) → ActionNoise."""
         parts = text.split(",")
         try:
             values = [float(p) for p in parts]
