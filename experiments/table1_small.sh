@@ -8,7 +8,8 @@
 # the learner itself works. TIER picks the recipe: `small` (≈ 6-9 M parameters, 56² local
 # views, 64×128 ERP) or `cpu` (the 2-core CPU recipe, 28² views, 16×32 ERP, here for more steps
 # than a CPU gives). With PACK=DIR each run directory (assets, latest checkpoint) is packed into
-# DIR/<method>.tar.gz, one file per method, to bring back from a machine that keeps no disk.
+# DIR/<method>.tar.gz, one file per method, to bring back from a machine that keeps no disk
+# (without the optimizer moments: what evaluation and serving read).
 #
 #   bash experiments/table1_small.sh [OUT_DIR]
 #   TIER=cpu STEPS=12000 EVAL=0 PACK=$OUT METHODS="priv panovla" bash ... /tmp/t1
@@ -55,7 +56,10 @@ n=$(wc -w <<<"$METHODS")
 # processes stop at start-up (UnparsedFlagAccessError); in-process loading gave ~28 steps/s per
 # run with four runs at once at the cpu tier.
 # Each process may take its share of the card's memory (JAX preallocates 75% by default).
-export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $n, 3))")
+# MEM_FRACTION overrides the share, for several of these scripts on one card.
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
+# TRAIN_UNTIL (epoch seconds) ends training at a wall-clock deadline, whatever collection took.
+if [ -n "${TRAIN_UNTIL:-}" ]; then TRAIN_TIMEOUT=$((TRAIN_UNTIL - $(date +%s))); fi
 pids=()
 for m in $METHODS; do
   cfg=$m extra=()
@@ -87,8 +91,9 @@ for m in $METHODS; do
   if [ -n "${PACK:-}" ]; then
     mkdir -p "$PACK"
     last=$(ls "$D/$m/checkpoints" | sort -n | tail -1)
-    tar -czf "$PACK/$m.tar.gz" -C "$D" "$m/assets" "$m/run.json" "$m/metrics.jsonl" \
-      "$m/checkpoints/$last" && step "packed $m (step $last): $(du -h "$PACK/$m.tar.gz" | cut -f1)"
+    # What evaluation and serving read (params, meta), not the optimizer moments (2x params).
+    tar -czf "$PACK/$m.tar.gz" -C "$D" --exclude opt_state "$m/assets" "$m/run.json" \
+      "$m/metrics.jsonl" "$m/checkpoints/$last" && step "packed $m (step $last): $(du -h "$PACK/$m.tar.gz" | cut -f1)"
   fi
 done
 step done
