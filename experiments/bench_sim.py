@@ -2,7 +2,7 @@
 
     python -m experiments.bench_sim [--batch 1 4 16 ...] [--steps N] [--out FILE.json]
         [--task move_pen] [--local-size 224] [--pano-height 256] [--fisheye 0]
-        [--compare-mjx-ray]
+        [--compare-mjx-ray] [--tile N ... [--max-candidates K ...]]
 
 For each batch size n it measures, on the current JAX backend:
 
@@ -13,6 +13,13 @@ For each batch size n it measures, on the current JAX backend:
   ``local-size``² plus the ERP panorama at ``pano-height`` × 2·``pano-height``, plus a dual
   fisheye of side ``--fisheye`` if non-zero) from the batched state, and the rays/s that is;
 - step+render: env steps/s when every step also renders all cameras (the closed-loop figure).
+
+With ``--tile N`` it also times a tile-culled renderer (``Renderer(tile=N,
+max_candidates=K)``, for every N and K given) on the same batched state, beside the full one:
+camera sets/s, rays/s, the speedup, whether its images equal the full render's, whether any
+tile overflowed (then the culled render fell back to the full cast, so its time includes both),
+and the candidates per tile of each geom type (mean and max over tiles, per camera) for
+choosing K.
 
 With ``--compare-mjx-ray`` it also times ``vmap(mjx.ray)`` over the ERP's rays of one env
 against this renderer's caster on the same rays. Prints a table and writes JSON with the
@@ -50,6 +57,8 @@ class BenchConfig:
     fisheye: int  # side S of a dual-fisheye frame [2, S, S] to render as well; 0 = none
     compare_mjx_ray: bool  # also time vmap(mjx.ray) on one env's ERP rays
     seed: int  # rng seed of the env resets and random actions
+    tiles: tuple[int, ...] = ()  # also time Renderer(tile=N) for each N beside the full render
+    max_candidates: tuple[int, ...] = (16,)  # K of the culled renderers, each with each N
 
 
 def _parse(argv) -> BenchConfig:
@@ -62,12 +71,18 @@ def _parse(argv) -> BenchConfig:
     p.add_argument("--fisheye", type=int, default=0)
     p.add_argument("--compare-mjx-ray", action="store_true")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tile", type=int, nargs="+", default=[], help="also time Renderer(tile=N)")
+    p.add_argument(
+        "--max-candidates", type=int, nargs="+", default=[16], help="K of the --tile renderers"
+    )
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     if any(b < 1 for b in args.batch) or args.steps < 1:
         p.error(f"--batch values and --steps must be >= 1 (got {args.batch}, {args.steps})")
     if args.local_size < 1 or args.pano_height < 1 or args.fisheye < 0:
         p.error("--local-size and --pano-height must be >= 1, --fisheye >= 0")
+    if any(v < 1 for v in args.tile + args.max_candidates):
+        p.error("--tile and --max-candidates values must be >= 1")
     cfg = BenchConfig(
         batches=tuple(args.batch),
         steps=args.steps,
@@ -77,6 +92,8 @@ def _parse(argv) -> BenchConfig:
         fisheye=args.fisheye,
         compare_mjx_ray=args.compare_mjx_ray,
         seed=args.seed,
+        tiles=tuple(args.tile),
+        max_candidates=tuple(args.max_candidates),
     )
     return cfg, args.out
 
@@ -232,6 +249,12 @@ def bench_batch(cfg: BenchConfig, n: int, progress) -> dict:
     row["render_sets_per_s"] = n / per
     row["render_rays_per_s"] = n * _rays_per_set(cams) / per
     row["drawn_geoms"] = renderer.num_geoms
+    if cfg.tiles:
+        row["culled"] = [
+            bench_culled(cfg, tile, k, env.mj_model, cams, geom_class, render, data)
+            for tile in cfg.tiles
+            for k in cfg.max_candidates
+        ]
     progress.update(1)
 
     @jax.jit
@@ -244,6 +267,50 @@ def bench_batch(cfg: BenchConfig, n: int, progress) -> dict:
     row["step_render_env_steps_per_s"] = n / per
     progress.update(1)
     return row
+
+
+def bench_culled(cfg: BenchConfig, tile, k, mj_model, cams, geom_class, render_full, data):
+    """Renderer(tile, max_candidates=k) timed on the batched ``data`` beside the full one
+    (``render_full``, jitted), its images compared with the full render's."""
+    n = jax.tree.leaves(data)[0].shape[0]
+    culled = Renderer(mj_model, cams, geom_class=geom_class, tile=tile, max_candidates=k)
+    render = jax.jit(culled.render_batch_with_stats)
+    first, per = _time(render, data, steps=cfg.steps)
+    # The full render again, right after: on a shared machine the two times then see the same
+    # load, so the speedup compares like with like.
+    _, full_s = _time(render_full, data, steps=cfg.steps)
+    images, overflow = render(data)
+    images, reference = jax.tree.map(np.asarray, (images, render_full(data)))
+    # XLA may round a depth differently in another program (one ulp), so say how far apart.
+    differ = {"rgb": 0, "seg": 0, "depth": 0}
+    depth_rel = 0.0
+    for cam, ref in reference.items():
+        got = images[cam]
+        differ["rgb"] += int(np.any(got["rgb"] != ref["rgb"], axis=-1).sum())
+        differ["seg"] += int((got["seg"] != ref["seg"]).sum())
+        differ["depth"] += int((got["depth"] != ref["depth"]).sum())
+        rel = np.abs(got["depth"] - ref["depth"]) / np.maximum(ref["depth"], 1e-30)
+        depth_rel = max(depth_rel, float(rel.max()))
+    counts = jax.jit(jax.vmap(culled.candidate_counts))(data)
+    return {
+        "tile": tile,
+        "max_candidates": k,
+        "compile_s": first,
+        "sets_per_s": n / per,
+        "rays_per_s": n * _rays_per_set(cams) / per,
+        "full_sets_per_s": n / full_s,
+        "full_rays_per_s": n * _rays_per_set(cams) / full_s,
+        "speedup": full_s / per,
+        "equal": not any(differ.values()),  # bitwise
+        "pixels_differing": differ,  # per output, over the batch's cameras
+        "depth_max_rel_diff": depth_rel,
+        "overflow": bool(overflow),
+        # {camera: {geom type: [mean, max] candidates per tile over the batch's tiles}}
+        "candidates": {
+            cam: {t: [float(jnp.mean(c)), int(jnp.max(c))] for t, c in per_type.items()}
+            for cam, per_type in counts.items()
+        },
+    }
 
 
 def compare_mjx_ray(cfg: BenchConfig) -> dict:
@@ -302,6 +369,19 @@ def main(argv=None) -> int:
             f"{r['render_sets_per_s']:>14.1f} {r['render_rays_per_s'] / 1e6:>9.2f} "
             f"{r['step_render_env_steps_per_s']:>20.1f}"
         )
+    for r in rows:
+        for c in r.get("culled", []):
+            print(
+                f"batch {r['batch']}: tile {c['tile']} K {c['max_candidates']}: "
+                f"{c['sets_per_s']:.1f} sets/s, {c['rays_per_s'] / 1e6:.2f} Mrays/s "
+                f"(full {c['full_sets_per_s']:.1f} sets/s, {c['full_rays_per_s'] / 1e6:.2f} "
+                f"Mrays/s), speedup {c['speedup']:.2f}x, "
+                f"equal {c['equal']} (pixels differing {c['pixels_differing']}, depth max rel "
+                f"{c['depth_max_rel_diff']:.1e}), overflow {c['overflow']}"
+            )
+            for cam, per_type in c["candidates"].items():
+                text = ", ".join(f"{t} {m:.2f}/{x}" for t, (m, x) in per_type.items())
+                print(f"    candidates per tile (mean/max) {cam}: {text}")
     if comparison:
         print(
             f"ERP {comparison['rays']} rays, {comparison['geoms']} geoms: vmap(mjx.ray) "

@@ -10,6 +10,18 @@ min-reduction over the geoms, so nothing of size [rays, geoms] need be stored: t
 GPU. Only the hit geom's normal is computed, for
 shading (``mjx.ray`` returns none; ``experiments/bench_sim.py --compare-mjx-ray`` times both).
 
+Tile culling (``Renderer(..., tile=N)``): testing every ray against every geom wastes most of the
+work, since a geom covers a small part of each image. Each camera's pixels are grouped into
+N × N tiles; a tile's rays lie inside a cone from the camera centre (precomputed axis and
+half-angle in the pose frame), and a geom whose bounding sphere misses that cone cannot be hit
+by any of them. Per tile and geom type, the first K candidates in slot order are gathered and
+only they are tested, with the same arithmetic as the full cast, so every (ray, geom) t is the
+same and ties break the same way: the images equal the full render's. (XLA may still compile
+that arithmetic differently in the two programs: with its default flags they came out bitwise
+equal; at backend optimisation level 0, as the tests run, some depths differed by an ulp or two.)
+A tile with more than K candidates of a type is an overflow; the batched render then falls back
+to the full cast.
+
 Outputs per camera (pure functions of the data; ``jax.vmap`` over envs, or use
 :meth:`Renderer.render_batch`):
 
@@ -42,7 +54,7 @@ depth edges must not be blended). S defaults to matching the ERP's angular resol
 S = ceil(H · fov / π). Outside the seam band the stitched rgb agrees with the direct ERP to
 within the resampling blur (``tests/test_sim_render.py`` states the PSNR it holds).
 
-Einsum letters: p pixels (rays), g geoms, i/j 3-D components.
+Einsum letters: p pixels (rays), g geoms, i/j 3-D components, t tiles.
 """
 
 from __future__ import annotations
@@ -77,6 +89,10 @@ _PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = (
 )
 _SUPPORTED = (_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX)
 _EPS = 1e-6  # m; hits closer than this to the origin are ignored
+# rad added to every tile cone's half-angle: it covers the float32 rounding of the rays, the cone
+# axis and the angles of the cull test (each ~1e-6 rad), so no geom a ray hits is ever culled.
+CONE_MARGIN = 1e-3
+_TYPE_NAMES = {t: mujoco.mjtGeom(t).name.removeprefix("mjGEOM_").lower() for t in _SUPPORTED}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,6 +153,17 @@ def segmentation_classes(
 
 
 @dataclasses.dataclass(frozen=True)
+class _Tiles:
+    """A camera's rays grouped into T tiles of P = N² neighbouring pixels, and each tile's cone."""
+
+    index: np.ndarray  # [T, P] int32: the camera's ray (row of _Camera.rays) at each tile entry;
+    # tiles past an image edge repeat the edge pixels
+    position: np.ndarray  # [p] int32: each ray's entry in the flattened [T * P] tiles
+    axis: np.ndarray  # [T, 3] float32 unit cone axes, pose frame
+    half_angle: np.ndarray  # [T] float32 radians: the widest ray from the axis, + CONE_MARGIN
+
+
+@dataclasses.dataclass(frozen=True)
 class _Camera:
     spec: CameraSpec
     obj: str  # "camera" or "site": where the pose is read from
@@ -144,6 +171,7 @@ class _Camera:
     rays: np.ndarray  # [p, 3] unit directions in the pose frame (MuJoCo camera or rig frame)
     valid: np.ndarray | None  # [p] bool (dual fisheye image circles), None: all valid
     shape: tuple[int, ...]  # output image shape without channels
+    tiles: _Tiles | None = None  # set when the renderer culls per tile
 
 
 class Renderer:
@@ -157,6 +185,16 @@ class Renderer:
       exclude_bodies: names of bodies whose geoms are not drawn (e.g. a camera housing).
       geom_groups: MuJoCo geom groups that are drawn (MuJoCo's viewer shows 0, 1, 2).
       light_dir: direction in which the fixed light travels, world frame.
+      tile: None casts every ray against every drawn geom. N culls per N × N pixel tile (see
+        the module docstring): a ray is tested only against the geoms whose bounding sphere
+        meets its tile's cone of rays, which is most of the cast's work saved when geoms are
+        small in the image. The images are the same either way (see the module docstring).
+      max_candidates: K, the most geoms of one type tested per tile when culling: the culled
+        cast's work is [rays, K] per type, so K bounds it. Types with at most K geoms, and
+        planes (infinite or room-sized: in nearly every cone), are tested in full. A tile with
+        more than K candidates of a type overflows; :meth:`render_batch` then renders the whole
+        batch with the full cast (exact, at the full cast's cost), and
+        :meth:`render_batch_with_stats` says so. :meth:`candidate_counts` helps choose K.
 
     Geoms that are fully transparent (alpha 0) or in other groups are skipped. Visible geoms of
     unsupported types (mesh, height field, SDF) raise a ValueError naming them.
@@ -171,14 +209,26 @@ class Renderer:
         exclude_bodies: Sequence[str] = (),
         geom_groups: Sequence[int] = (0, 1, 2),
         light_dir: Sequence[float] = DEFAULT_LIGHT_DIR,
+        tile: int | None = None,
+        max_candidates: int = 16,
     ):
         if not cameras:
             raise ValueError("Renderer needs at least one CameraSpec")
         names = [c.name for c in cameras]
         if len(set(names)) != len(names):
             raise ValueError(f"camera names must be unique, got {names}")
+        if tile is not None and tile < 1:
+            raise ValueError(f"tile must be None or >= 1, got {tile}")
+        if max_candidates < 1:
+            raise ValueError(f"max_candidates must be >= 1, got {max_candidates}")
+        self.tile = tile
+        self.max_candidates = int(max_candidates)
         self.cameras = tuple(cameras)
         self._cams = tuple(self._camera(mj_model, c) for c in cameras)
+        if tile is not None:
+            self._cams = tuple(
+                dataclasses.replace(c, tiles=_make_tiles(c.rays, c.shape, tile)) for c in self._cams
+            )
         if geom_class is None:
             geom_class = segmentation_classes(mj_model)
         geom_class = np.asarray(geom_class)
@@ -220,7 +270,9 @@ class Renderer:
         # Per type: positions (within the drawn geoms) of the geoms of that type, static.
         self._by_type = {t: np.nonzero(gtype == t)[0] for t in _SUPPORTED if np.any(gtype == t)}
         self._gtype = jnp.asarray(gtype, jnp.int32)
-        self._size = jnp.asarray(np.asarray(mj_model.geom_size)[self.geom_ids], jnp.float32)
+        size = np.asarray(mj_model.geom_size)[self.geom_ids]
+        self._size = jnp.asarray(size, jnp.float32)
+        self._radius = bounding_radius(gtype, size)  # [g] float32, static
         self._albedo = jnp.asarray(rgba[self.geom_ids, :3], jnp.float32)
         self._class = jnp.asarray(geom_class[self.geom_ids], jnp.int32)
         light = -np.asarray(light_dir, dtype=np.float64)
@@ -271,21 +323,86 @@ class Renderer:
 
         Returns {camera name: {"rgb": uint8 [..., 3], "depth": float32 [...], "seg": int32 [...]}}
         with [...] = [h, w] (pinhole, erp) or [2, S, S] (dual_fisheye). Pure and jittable.
+        With ``tile``, an overflow falls back to the full cast through ``lax.cond``; under
+        ``jax.vmap`` that cond becomes a select that runs both casts, so batch with
+        :meth:`render_batch`, which decides once for the whole batch.
         """
-        geom_xpos = jnp.asarray(data.geom_xpos, jnp.float32)[self.geom_ids]  # [g, 3]
+        if self.tile is None:
+            return self._render(data, cull=False)[0]
+        images, overflow = self._render(data, cull=True)
+        return jax.lax.cond(overflow, lambda: self._render(data, cull=False)[0], lambda: images)
+
+    def render_batch(self, data) -> dict[str, dict[str, jax.Array]]:
+        """:meth:`render` vmapped over a leading env axis of batched MJX data (jit it outside)."""
+        return self.render_batch_with_stats(data)[0]
+
+    def render_batch_with_stats(self, data) -> tuple[dict[str, dict[str, jax.Array]], jax.Array]:
+        """(:meth:`render_batch`'s images, overflow: bool [] scalar) of batched MJX data.
+
+        With ``tile``, the culled cast renders the batch; if any tile of any camera of any env
+        had more than ``max_candidates`` candidates of a type (``overflow``), the batch is
+        rendered again with the full cast instead. The cond is on one scalar outside the vmap,
+        so only one branch runs. Without ``tile``, overflow is always False.
+        """
+        if self.tile is None:
+            return jax.vmap(lambda d: self._render(d, cull=False)[0])(data), jnp.bool_(False)
+        images, overflow = jax.vmap(lambda d: self._render(d, cull=True))(data)
+        overflow = jnp.any(overflow)
+
+        def full():
+            return jax.vmap(lambda d: self._render(d, cull=False)[0])(data)
+
+        return jax.lax.cond(overflow, full, lambda: images), overflow
+
+    def candidate_counts(self, data) -> dict[str, dict[str, jax.Array]]:
+        """Candidate geoms per tile of one state: {camera: {type name: int32 [T]}} (needs
+        ``tile``; every non-plane type, culled or not). For choosing ``max_candidates``."""
+        if self.tile is None:
+            raise ValueError("candidate_counts needs a Renderer built with tile=N")
+        geom_xpos, _ = self._geom_poses(data)
+        out = {}
+        for cam in self._cams:
+            pos, mat = self._pose(data, cam)
+            cand = self._tile_candidates(cam.tiles, pos, mat, geom_xpos)
+            out[cam.spec.name] = {
+                _TYPE_NAMES[t]: jnp.sum(cand[:, slots], axis=1, dtype=jnp.int32)
+                for t, slots in self._by_type.items()
+                if t != _PLANE
+            }
+        return out
+
+    def _geom_poses(self, data):
+        """(geom_xpos [g, 3], geom_xmat [g, 3, 3]) of the drawn geoms."""
+        geom_xpos = jnp.asarray(data.geom_xpos, jnp.float32)[self.geom_ids]
         geom_xmat = jnp.asarray(data.geom_xmat, jnp.float32).reshape(-1, 3, 3)[self.geom_ids]
+        return geom_xpos, geom_xmat
+
+    @staticmethod
+    def _pose(data, cam: _Camera):
+        """(centre [3], rotation [3, 3] pose frame -> world) of a camera."""
+        if cam.obj == "camera":
+            pos = jnp.asarray(data.cam_xpos, jnp.float32)[cam.index]
+            mat = jnp.asarray(data.cam_xmat, jnp.float32).reshape(-1, 3, 3)[cam.index]
+        else:
+            pos = jnp.asarray(data.site_xpos, jnp.float32)[cam.index]
+            mat = jnp.asarray(data.site_xmat, jnp.float32).reshape(-1, 3, 3)[cam.index]
+        return pos, mat
+
+    def _render(self, data, *, cull: bool):
+        """(images as :meth:`render`, overflow bool []) of one state, culled or full cast."""
+        geom_xpos, geom_xmat = self._geom_poses(data)
         # Each camera's rays share its centre, so each camera gets its own cast (the geoms'
         # local origins are then per geom, not per ray); shading runs once over all rays.
         origins, dirs, ts, slots = [], [], [], []
+        overflow = jnp.bool_(False)
         for cam in self._cams:
-            if cam.obj == "camera":
-                pos = jnp.asarray(data.cam_xpos, jnp.float32)[cam.index]
-                mat = jnp.asarray(data.cam_xmat, jnp.float32).reshape(-1, 3, 3)[cam.index]
-            else:
-                pos = jnp.asarray(data.site_xpos, jnp.float32)[cam.index]
-                mat = jnp.asarray(data.site_xmat, jnp.float32).reshape(-1, 3, 3)[cam.index]
+            pos, mat = self._pose(data, cam)
             cam_dirs = jnp.asarray(cam.rays) @ mat.T  # [p_cam, 3] world
-            t, slot = self.cast(pos, cam_dirs, geom_xpos, geom_xmat)
+            if cull:
+                t, slot, over = self._cast_tiles(cam, pos, mat, cam_dirs, geom_xpos, geom_xmat)
+                overflow = overflow | over
+            else:
+                t, slot = self.cast(pos, cam_dirs, geom_xpos, geom_xmat)
             dirs.append(cam_dirs)
             origins.append(jnp.broadcast_to(pos, cam.rays.shape))
             ts.append(t)
@@ -314,11 +431,7 @@ class Renderer:
                 "seg": c_seg.reshape(cam.shape),
             }
             start = stop
-        return out
-
-    def render_batch(self, data) -> dict[str, dict[str, jax.Array]]:
-        """:meth:`render` vmapped over a leading env axis of batched MJX data (jit it outside)."""
-        return jax.vmap(self.render)(data)
+        return out, overflow
 
     def cast(self, origins, dirs, geom_xpos, geom_xmat):
         """Nearest hit of each ray: (t [p] metres, inf on a miss; slot [p] int32).
@@ -327,36 +440,96 @@ class Renderer:
         geom_xmat [g, 3, 3] of the drawn geoms (``geom_ids``), which ``slot`` indexes (its value
         on a miss is meaningless).
         """
-        shared = origins.ndim == 1
         best_t = jnp.full(dirs.shape[:1], jnp.inf, jnp.float32)
         best_slot = jnp.zeros(dirs.shape[:1], jnp.int32)
         for gtype, slots in self._by_type.items():
-            slots_j = jnp.asarray(slots, jnp.int32)
-            mat = geom_xmat[slots_j]  # [gt, 3, 3]
-            centre = jnp.einsum("gji,gj->gi", mat, geom_xpos[slots_j])  # R^T x, [gt, 3]
-
-            # Local coordinates v_i = sum_j R_ji w_j, element-wise so XLA fuses them with the
-            # hit test and the reduction over geoms: [p, gt] per component.
-            def local(w, mat=mat):
-                return [
-                    w[:, 0:1] * mat[None, :, 0, i]
-                    + w[:, 1:2] * mat[None, :, 1, i]
-                    + w[:, 2:3] * mat[None, :, 2, i]
-                    for i in range(3)
-                ]
-
-            if shared:  # one origin: its local coordinates are per geom, [1, gt]
-                o_local = jnp.einsum("gji,j->gi", mat, origins) - centre
-                o = [o_local[None, :, i] for i in range(3)]
-            else:
-                o = [c - centre[None, :, i] for i, c in enumerate(local(origins))]
-            d = local(dirs)
-            t = _INTERSECT[gtype](o, d, self._size[slots_j].T[:, None, :])
-            t_min, k = _min_and_index(t)
+            t_min, slot = self._cast_type(gtype, slots, origins, dirs, geom_xpos, geom_xmat)
             closer = t_min < best_t
             best_t = jnp.where(closer, t_min, best_t)
-            best_slot = jnp.where(closer, slots_j[k], best_slot)
+            best_slot = jnp.where(closer, slot, best_slot)
         return best_t, best_slot
+
+    def _cast_type(self, gtype, slots, origins, dirs, geom_xpos, geom_xmat):
+        """Nearest hit among the geoms of one type (positions ``slots`` [gt] in the drawn geoms):
+        (t [p], slot [p]); the other arguments as :meth:`cast`."""
+        slots_j = jnp.asarray(slots, jnp.int32)
+        mat = geom_xmat[slots_j]  # [gt, 3, 3]
+        centre = jnp.einsum("gji,gj->gi", mat, geom_xpos[slots_j])  # R^T x, [gt, 3]
+        if origins.ndim == 1:  # one origin: its local coordinates are per geom, [1, gt]
+            o_local = jnp.einsum("gji,j->gi", mat, origins) - centre
+            o = [o_local[None, :, i] for i in range(3)]
+        else:
+            o = [c - centre[None, :, i] for i, c in enumerate(_to_local(origins, mat))]
+        d = _to_local(dirs, mat)
+        t = _INTERSECT[gtype](o, d, self._size[slots_j].T[:, None, :])
+        t_min, k = _min_and_index(t)
+        return t_min, slots_j[k]
+
+    def _tile_candidates(self, tiles: _Tiles, pos, mat, geom_xpos):
+        """[T, g] bool: drawn geom g's bounding sphere meets tile T's cone (camera at pos)."""
+        axis = jnp.asarray(tiles.axis) @ mat.T  # [T, 3] world
+        return cone_meets_sphere(
+            axis, jnp.asarray(tiles.half_angle), pos, geom_xpos, jnp.asarray(self._radius)
+        )
+
+    def _cast_tiles(self, cam: _Camera, pos, mat, cam_dirs, geom_xpos, geom_xmat):
+        """:meth:`cast` of one camera's rays (shared origin pos [3], cam_dirs [p, 3] world),
+        tile-culled: (t [p], slot [p], overflow bool []).
+
+        Per type, the same per-geom quantities as :meth:`cast` (frame, local origin, size) are
+        gathered for each tile's candidates, so each (ray, geom) t is computed by the same
+        float32 arithmetic; candidates keep ascending slot order, so the min-reduction breaks
+        ties as :meth:`cast` does, and types combine in the same order with the same strict <.
+        """
+        tiles = cam.tiles
+        num_tiles, per_tile = tiles.index.shape
+        tile_dirs = cam_dirs[jnp.asarray(tiles.index)]  # [T, P, 3]
+        cand = self._tile_candidates(tiles, pos, mat, geom_xpos)  # [T, g]
+        best_t = jnp.full((num_tiles, per_tile), jnp.inf, jnp.float32)
+        best_slot = jnp.zeros((num_tiles, per_tile), jnp.int32)
+        overflow = jnp.bool_(False)
+        for gtype, slots in self._by_type.items():
+            if gtype == _PLANE or len(slots) <= self.max_candidates:
+                t_min, slot = self._cast_type(
+                    gtype, slots, pos, tile_dirs.reshape(-1, 3), geom_xpos, geom_xmat
+                )
+                t_min, slot = t_min.reshape(num_tiles, per_tile), slot.reshape(num_tiles, per_tile)
+            else:
+                t_min, slot, over = self._cast_type_culled(
+                    gtype, slots, cand[:, slots], pos, tile_dirs, geom_xpos, geom_xmat
+                )
+                overflow = overflow | over
+            closer = t_min < best_t
+            best_t = jnp.where(closer, t_min, best_t)
+            best_slot = jnp.where(closer, slot, best_slot)
+        position = jnp.asarray(tiles.position)
+        return best_t.reshape(-1)[position], best_slot.reshape(-1)[position], overflow
+
+    def _cast_type_culled(self, gtype, slots, cand, pos, tile_dirs, geom_xpos, geom_xmat):
+        """:meth:`_cast_type` of tiled rays tile_dirs [T, P, 3] from pos [3] against each tile's
+        first K = ``max_candidates`` candidates (cand [T, gt] bool): (t [T, P], slot [T, P],
+        overflow bool [], some tile has more than K)."""
+        slots_j = jnp.asarray(slots, jnp.int32)
+        mat = geom_xmat[slots_j]  # [gt, 3, 3]
+        centre = jnp.einsum("gji,gj->gi", mat, geom_xpos[slots_j])  # R^T x, [gt, 3]
+        o_local = jnp.einsum("gji,j->gi", mat, pos) - centre  # [gt, 3], as _cast_type has it
+        num, k_max = len(slots), self.max_candidates
+        count = jnp.sum(cand, axis=1, dtype=jnp.int32)  # [T]
+        # Candidates get distinct keys decreasing with position, the rest 0: top_k then lists the
+        # candidates first, in ascending slot order (the order cast's ties follow), whatever its
+        # own tie rule.
+        key = jnp.where(cand, num - jnp.arange(num, dtype=jnp.int32), 0)
+        _, pick = jax.lax.top_k(key, k_max)  # [T, K] positions within this type
+        live = jnp.arange(k_max) < count[:, None]  # [T, K]: False for fill entries
+        mat_c = mat[pick]  # [T, K, 3, 3]
+        o_c, size_c = o_local[pick], self._size[slots_j][pick]  # [T, K, 3]
+        o = [o_c[:, None, :, i] for i in range(3)]  # [T, 1, K]
+        s = [size_c[:, None, :, i] for i in range(3)]
+        t = _INTERSECT[gtype](o, _to_local(tile_dirs, mat_c), s)  # [T, P, K]
+        t = jnp.where(live[:, None, :], t, jnp.inf)  # a fill entry never wins
+        t_min, k = _min_and_index(t)  # [T, P]
+        slot = jnp.take_along_axis(slots_j[pick], k, axis=1)
+        return t_min, slot, jnp.any(count > k_max)
 
     def _shade(self, origins, dirs, t, slot, geom_xpos, geom_xmat):
         """(rgb [p, 3] uint8, depth [p], seg [p]) of rays [p, 3] whose hits are t, slot [p]."""
@@ -379,18 +552,106 @@ class Renderer:
 
 
 def _min_and_index(t):
-    """Row minimum and its column of t [p, g] in one variadic reduction (no [p, g] gather)."""
-    index = jax.lax.broadcasted_iota(jnp.int32, t.shape, 1)
+    """Minimum over the last axis of t [..., g] and its index, ties to the lowest: ([...],
+    int32 [...]) in one variadic reduction (no [..., g] gather)."""
+    axis = t.ndim - 1
+    index = jax.lax.broadcasted_iota(jnp.int32, t.shape, axis)
 
     def pick(a, b):
         take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] <= b[1]))
         return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
 
-    return jax.lax.reduce((t, index), (jnp.float32(jnp.inf), jnp.int32(0)), pick, (1,))
+    return jax.lax.reduce((t, index), (jnp.float32(jnp.inf), jnp.int32(0)), pick, (axis,))
+
+
+def _to_local(w, mat):
+    """Vectors w [..., p, 3] in the frames mat [..., g, 3, 3]: v_i = sum_j R_ji w_j as 3 arrays
+    [..., p, g], element-wise so XLA fuses them with the hit test and the reduction over geoms."""
+    return [
+        w[..., 0:1] * mat[..., None, :, 0, i]
+        + w[..., 1:2] * mat[..., None, :, 1, i]
+        + w[..., 2:3] * mat[..., None, :, 2, i]
+        for i in range(3)
+    ]
 
 
 def _flat(rays) -> np.ndarray:
     return np.asarray(rays, dtype=np.float32).reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# Tile culling: cones of rays against bounding spheres
+
+
+def bounding_radius(gtype, size) -> np.ndarray:
+    """Radius [g] float32 of the sphere about each geom's centre that contains it, from its type
+    [g] and geom_size [g, 3]; inf for planes (never culled)."""
+    gtype, size = np.asarray(gtype), np.asarray(size, np.float64)
+    r, h = size[:, 0], size[:, 1]
+    radius = np.select(
+        [
+            gtype == _SPHERE,
+            gtype == _CAPSULE,
+            gtype == _CYLINDER,
+            gtype == _ELLIPSOID,
+            gtype == _BOX,
+        ],
+        [r, r + h, np.hypot(r, h), size.max(axis=1), np.linalg.norm(size, axis=1)],
+        default=np.inf,
+    )
+    return radius.astype(np.float32)
+
+
+def cone_meets_sphere(axis, half_angle, apex, centres, radii):
+    """Whether a ray from ``apex`` within a cone can meet a sphere: [T, g] bool.
+
+    axis [T, 3] unit cone axes, half_angle [T] radians, apex [3] the cones' common apex (the
+    camera centre), centres [g, 3], radii [g]. True when the apex is inside the sphere, or the
+    angle between the axis and the centre is at most half_angle + asin(r / distance) (the
+    sphere's angular radius seen from the apex): every ray that meets the sphere is within that
+    of the centre, so False is a proof that no ray of the cone hits it.
+    """
+    v = centres - apex  # [g, 3]
+    dist = jnp.linalg.norm(v, axis=-1)  # [g]
+    along = jnp.einsum("ti,gi->tg", axis, v)
+    across = jnp.linalg.norm(jnp.cross(axis[:, None, :], v[None, :, :]), axis=-1)  # [T, g]
+    # atan2 of both components is accurate at every angle; acos of a dot product loses ~3e-4
+    # rad near 0 in float32 (and NaNs past ±1), which is not within CONE_MARGIN.
+    angle = jnp.arctan2(across, along)
+    spread = jnp.arctan2(radii, jnp.sqrt(jnp.maximum(dist * dist - radii * radii, 0.0)))
+    return (dist <= radii)[None, :] | (angle <= half_angle[:, None] + spread[None, :])
+
+
+def _make_tiles(rays, shape, tile: int) -> _Tiles:
+    """Tiles of N = ``tile`` pixels square of a camera's rays [p, 3] (pose frame) whose image
+    is ``shape``: [h, w], or [2, S, S] (each lens tiled on its own)."""
+    lenses, (h, w) = (1, shape) if len(shape) == 2 else (shape[0], shape[1:])
+    rows, cols = -(-h // tile), -(-w // tile)  # tiles per column and row; the last may overhang
+    # Pixel (lens, row, col) of every tile entry [lenses, rows, cols, N, N]; entries past the
+    # image repeat its last row / column, so they change neither the cone nor the result.
+    lens = np.arange(lenses)[:, None, None, None, None]
+    row = np.minimum(np.arange(rows)[:, None, None, None] * tile + np.arange(tile)[:, None], h - 1)
+    col = np.minimum(np.arange(cols)[:, None, None] * tile + np.arange(tile), w - 1)
+    index = (lens * h + row[None]) * w + col[None, None]
+    index = index.reshape(lenses * rows * cols, tile * tile).astype(np.int32)
+    # Where each pixel sits in the flattened tiles (the inverse map, without the repeats).
+    lens, row, col = (a.reshape(-1) for a in np.indices((lenses, h, w)))
+    tile_id = (lens * rows + row // tile) * cols + col // tile
+    position = (tile_id * tile * tile + (row % tile) * tile + col % tile).astype(np.int32)
+    members = np.asarray(rays, np.float64)[index]  # [T, P, 3]
+    mean = members.sum(axis=1)
+    norm = np.linalg.norm(mean, axis=-1, keepdims=True)
+    axis = mean / np.maximum(norm, 1e-12)
+    across = np.linalg.norm(np.cross(axis[:, None, :], members), axis=-1)
+    angle = np.arctan2(across, np.einsum("ti,tpi->tp", axis, members)).max(axis=1)
+    # A tile whose rays cancel out (wider than a hemisphere) has no useful axis: cull nothing.
+    half_angle = np.where(norm[:, 0] > 1e-6, angle + CONE_MARGIN, np.pi)
+    return _Tiles(
+        index=index,
+        position=position,
+        axis=axis.astype(np.float32),
+        half_angle=half_angle.astype(np.float32),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -595,4 +856,8 @@ class FisheyePano:
 
     def render_batch(self, data) -> dict[str, dict[str, jax.Array]]:
         """:meth:`render` vmapped over a leading env axis of batched MJX data (jit it outside)."""
-        return jax.vmap(self.render)(data)
+        # The wrapped renderer's own batch entry, so a tiled one decides its fallback once.
+        out = dict(self.renderer.render_batch(data))
+        fisheye = out[self.fisheye_name] if self.keep_fisheye else out.pop(self.fisheye_name)
+        out[self.pano_name] = jax.vmap(self.stitch)(fisheye)
+        return out

@@ -15,7 +15,15 @@ from mujoco import mjx
 from panovla_jax import embodiment as E
 from panovla_jax import spherical
 from panovla_jax.robot import mjcf
-from sim.render import CameraSpec, Renderer, segmentation_classes
+from sim.render import (
+    CONE_MARGIN,
+    CameraSpec,
+    Renderer,
+    _make_tiles,
+    bounding_radius,
+    cone_meets_sphere,
+    segmentation_classes,
+)
 
 # Box room: inner faces at x = ±HX, y = ±HY, floor z = 0 (a plane), ceiling z = HZ (boxes).
 HX, HY, HZ = 2.0, 1.5, 2.5
@@ -390,3 +398,195 @@ def test_fisheye_pano_source_agrees_with_the_direct_erp_away_from_the_seam():
     assert (b["seg"] == a["seg"])[outside].mean() >= 0.95
     with pytest.raises(ValueError, match="pano_source"):
         make_renderer(*args, pano_source="cubemap")
+
+
+# --------------------------------------------------------------------------------------------
+# Tile culling: Renderer(tile=N) against the full cast
+
+
+def test_cone_meets_sphere():
+    """Behind the cone: never a candidate; the camera inside a sphere: always; and no sphere
+    that a ray of the cone hits is ever culled (brute force over sampled rays)."""
+    axis = jnp.asarray([[1.0, 0.0, 0.0]])
+    half = jnp.asarray([0.1])
+    apex = jnp.asarray([0.5, -0.2, 1.0])
+    cases = {  # centre offset from the apex, radius, candidate
+        "ahead": ((5.0, 0.3, 0.0), 0.1, True),
+        "behind": ((-5.0, 0.0, 0.0), 1.0, False),
+        "just behind": ((-0.3, 0.0, 0.0), 0.25, False),
+        "camera inside": ((-0.3, 0.0, 0.0), 0.5, True),
+        "beside, out of the cone": ((5.0, 1.0, 0.0), 0.1, False),  # 0.197 rad > 0.1 + 0.0196
+        "beside, grazing the cone": ((5.0, 1.0, 0.0), 0.5, True),  # 0.197 rad < 0.1 + 0.0995
+    }
+    offsets = jnp.asarray([c[0] for c in cases.values()], jnp.float32)
+    radii = jnp.asarray([c[1] for c in cases.values()], jnp.float32)
+    got = np.asarray(cone_meets_sphere(axis, half, apex, apex + offsets, radii))[0]
+    for (name, (_, _, expected)), value in zip(cases.items(), got, strict=True):
+        assert value == expected, name
+
+    rng = np.random.default_rng(0)
+    num_cones, num_spheres, num_rays = 8, 200, 400
+    axes = rng.standard_normal((num_cones, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    halves = rng.uniform(0.02, 0.3, num_cones)
+    centres = rng.uniform(-3, 3, (num_spheres, 3))
+    spheres_r = rng.uniform(0.05, 0.6, num_spheres)
+    cand = np.asarray(
+        cone_meets_sphere(
+            jnp.asarray(axes, jnp.float32),
+            jnp.asarray(halves, jnp.float32),
+            jnp.zeros(3),
+            jnp.asarray(centres, jnp.float32),
+            jnp.asarray(spheres_r, jnp.float32),
+        )
+    )
+    for c in range(num_cones):
+        # Rays uniform in the cone's solid angle, its rim included.
+        cos_theta = rng.uniform(np.cos(halves[c]), 1.0, num_rays)
+        cos_theta[:40] = np.cos(halves[c])
+        phi = rng.uniform(0, 2 * np.pi, num_rays)
+        u = np.cross(axes[c], [0.0, 0.0, 1.0] if abs(axes[c, 2]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(axes[c], u)
+        sin_theta = np.sqrt(1 - cos_theta**2)
+        rays = cos_theta[:, None] * axes[c] + sin_theta[:, None] * (
+            np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
+        )
+        along = rays @ centres.T  # [rays, spheres]: the closest approach along each ray
+        closest = np.linalg.norm(centres, axis=1) ** 2 - np.maximum(along, 0.0) ** 2
+        hit = np.any(closest <= spheres_r**2, axis=0)
+        assert np.all(cand[c][hit]), c
+        assert (~cand[c]).sum() > num_spheres // 2  # and it does cull
+
+
+def test_tiles_cover_the_image_and_bound_their_rays():
+    """Tiles of an image whose sides are no multiple of N: every pixel in exactly one tile
+    entry (the overhang repeats edge pixels), and every ray inside its tile's cone."""
+    erp = spherical.erp_rays(13, 26).reshape(-1, 3)
+    fisheye = spherical.dual_fisheye_rays(5)[0].reshape(-1, 3)
+    for rays, shape, tile in ((erp, (13, 26), 4), (erp, (13, 26), 1), (fisheye, (2, 5, 5), 2)):
+        tiles = _make_tiles(rays, shape, tile)
+        np.testing.assert_array_equal(
+            tiles.index.reshape(-1)[tiles.position], np.arange(math.prod(shape))
+        )
+        members = rays[tiles.index]  # [T, P, 3]
+        across = np.linalg.norm(np.cross(tiles.axis[:, None, :], members), axis=-1)
+        angle = np.arctan2(across, np.einsum("ti,tpi->tp", tiles.axis, members))
+        assert np.all(angle <= tiles.half_angle[:, None] - CONE_MARGIN + 1e-6)
+    tiles = _make_tiles(np.zeros((4 * 6, 3)), (4, 6), 2)
+    assert tiles.index.shape == (2 * 3, 4)
+    np.testing.assert_array_equal(tiles.index[0], [0, 1, 6, 7])  # neighbouring pixels
+
+
+def test_bounding_radius():
+    types = [int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
+    types += [int(mujoco.mjtGeom.mjGEOM_CYLINDER), int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)]
+    types += [int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_PLANE)]
+    size = np.array(
+        [[0.3, 0, 0], [0.1, 0.4, 0], [0.3, 0.4, 0], [0.1, 0.5, 0.2], [1, 2, 2], [1, 1, 1]]
+    )
+    np.testing.assert_allclose(
+        bounding_radius(np.array(types), size), [0.3, 0.5, 0.5, 0.5, 3.0, np.inf], rtol=1e-6
+    )
+
+
+@pytest.fixture(scope="module")
+def pen_states():
+    """move_pen states as one batch: a reset, and resets with the arms off home (N(0, 0.4 rad)
+    per joint) and the base moved, so robot geoms come close to the cameras."""
+    from sim.env import MujocoEnv
+
+    env = MujocoEnv("move_pen")
+    model, data = env.model, env.data
+    rng = np.random.default_rng(0)
+    datas = []
+    for i in range(4):
+        env.reset(i)
+        if i:
+            for name in E.ARM_JOINTS:
+                data.qpos[model.joint(name).qposadr[0]] += 0.4 * rng.standard_normal()
+            for name, scale in zip(E.BASE_JOINTS, (0.2, 0.2, 0.5), strict=True):
+                data.qpos[model.joint(name).qposadr[0]] += scale * rng.standard_normal()
+            mujoco.mj_forward(model, data)
+        datas.append(mjx.put_data(model, data))
+    return model, env.sim.geom_class, jax.tree.map(lambda *x: jnp.stack(x), *datas)
+
+
+# (cameras, tile, K): K covers every tile's candidates of these states (candidate_counts: at
+# most 9 boxes and 8 capsules per tile), below the scene's 19 boxes and 10 capsules, so those
+# types go through the culled cast. The second set has no side divisible by its tile.
+CULLED_SETS = {
+    "divisible": (
+        [
+            CameraSpec("front", "pinhole", 24, 32),
+            CameraSpec(E.PANO_CAMERA, "erp", 16, 32),
+        ],
+        2,
+        9,
+    ),
+    "ragged": (
+        [
+            CameraSpec("right_wrist", "pinhole", 20, 31),
+            CameraSpec("fisheye", "dual_fisheye", 22, 22, frame=E.PANO_CAMERA),
+        ],
+        3,
+        9,
+    ),
+}
+
+
+def _same_images(a, b):
+    """rgb and seg equal; depth equal up to float32 rounding (1e-6 relative; misses, depth 0,
+    exactly). The culled cast runs the full cast's arithmetic on each (ray, geom) pair, but XLA
+    may compile it differently in another program. With XLA's default flags the images came out
+    bitwise equal (these sets, and bench_sim --tile at 224² + 256 x 512); under this suite's flags
+    (conftest.py: backend optimisation level 0) up to 154 of 3,072 depths of a camera differed
+    by one or two ulps (<= 2.3e-7 relative), rgb and seg still equal."""
+    for cam in b:
+        np.testing.assert_array_equal(a[cam]["rgb"], b[cam]["rgb"], err_msg=f"{cam} rgb")
+        np.testing.assert_array_equal(a[cam]["seg"], b[cam]["seg"], err_msg=f"{cam} seg")
+        np.testing.assert_array_equal(a[cam]["depth"] == 0, b[cam]["depth"] == 0, err_msg=cam)
+        np.testing.assert_allclose(a[cam]["depth"], b[cam]["depth"], rtol=1e-6, atol=0)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", sorted(CULLED_SETS))
+def test_tile_culled_render_equals_the_full_render(pen_states, name):
+    """Moved arms and base, pinhole, ERP and dual-fisheye cameras: the same images
+    (:func:`_same_images`)."""
+    model, geom_class, batch = pen_states
+    cams, tile, k = CULLED_SETS[name]
+    full = Renderer(model, cams, geom_class=geom_class)
+    culled = Renderer(model, cams, geom_class=geom_class, tile=tile, max_candidates=k)
+    expected = jax.tree.map(np.asarray, jax.jit(full.render_batch)(batch))
+    images, overflow = jax.jit(culled.render_batch_with_stats)(batch)
+    assert not bool(overflow)  # so these are the culled cast's images, not the fallback's
+    _same_images(jax.tree.map(np.asarray, images), expected)
+    for cam in cams:
+        assert np.any(expected[cam.name]["seg"] > 0), cam.name
+    # It does cull: most tiles test far fewer geoms than the scene has.
+    counts = jax.tree.map(np.asarray, jax.jit(jax.vmap(culled.candidate_counts))(batch))
+    for cam in cams:
+        assert counts[cam.name]["box"].max() <= k and counts[cam.name]["box"].mean() < 4
+
+
+@pytest.mark.timeout(120)
+def test_tile_overflow_falls_back_to_the_full_cast(pen_states):
+    """max_candidates=1: tiles overflow, it is reported, and the images are still exact (for
+    the batch, and for one state through render's own cond)."""
+    model, geom_class, batch = pen_states
+    cams = [CameraSpec("front", "pinhole", 12, 16)]
+    full = Renderer(model, cams, geom_class=geom_class)
+    culled = Renderer(model, cams, geom_class=geom_class, tile=4, max_candidates=1)
+    expected = jax.tree.map(np.asarray, jax.jit(full.render_batch)(batch))
+    counts = jax.jit(jax.vmap(culled.candidate_counts))(batch)
+    assert int(counts["front"]["box"].max()) > 1  # a real overflow
+    images, overflow = jax.jit(culled.render_batch_with_stats)(batch)
+    assert bool(overflow)
+    _same_images(jax.tree.map(np.asarray, images), expected)
+    one = jax.jit(culled.render)(jax.tree.map(lambda x: x[1], batch))
+    _same_images(jax.tree.map(np.asarray, one), jax.tree.map(lambda x: x[1], expected))
+    with pytest.raises(ValueError, match="tile"):
+        full.candidate_counts(jax.tree.map(lambda x: x[0], batch))
+    with pytest.raises(ValueError, match="max_candidates"):
+        Renderer(model, cams, tile=4, max_candidates=0)
