@@ -1,0 +1,51 @@
+"""`experiments.probe_pano`: the panorama path learns a setting the ERP shows, and bad input is
+named."""
+
+import json
+
+import numpy as np
+
+from data_pipeline import DatasetWriter
+from data_pipeline.synthetic import synthetic_episode
+from experiments import probe_pano
+
+SETTINGS = {"front": 16, "left": 8, "right": 24}  # column of the marker in a 16x32 ERP
+
+
+def _dataset(root, rng, per_setting):
+    """Episodes whose ERP shows a bright marker at its setting's column, on noise."""
+    with DatasetWriter(root) as w:
+        for setting, col in SETTINGS.items():
+            for _ in range(per_setting):
+                ep = synthetic_episode(rng, num_frames=3, image_size=(16, 16), pano_height=16)
+                pano = rng.integers(60, 120, ep.pano.shape, dtype=np.uint8)
+                shift = rng.integers(-1, 2)
+                pano[:, 6:10, col + shift - 2 : col + shift + 2] = (250, 40, 40)
+                ep.pano, ep.spatial_setting = pano, setting
+                w.add_episode(ep)
+
+
+def test_the_probe_reads_a_setting_the_panorama_shows(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    _dataset(tmp_path / "train", rng, 6)
+    _dataset(tmp_path / "held", rng, 3)
+    out = tmp_path / "probe.json"
+    argv = ["--data", str(tmp_path / "train"), "--heldout", str(tmp_path / "held"),
+            "--grid", "2,4", "--frames", "0,1", "--steps", "150", "--out", str(out)]  # fmt: skip
+    assert probe_pano.main(argv) == 0
+    r = json.loads(out.read_text())
+    assert r["erp"] == [16, 32] and r["train_frames"] == 36 and r["heldout_episodes"] == 9
+    assert r["heldout_accuracy"]["all"] >= 0.9, r
+    assert set(r["heldout_accuracy"]) == {"all", *SETTINGS}
+    assert "held-out frame 0" in capsys.readouterr().out
+
+
+def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    _dataset(tmp_path / "train", rng, 1)
+    base = ["--data", str(tmp_path / "train"), "--heldout"]
+    assert probe_pano.main([*base, str(tmp_path / "missing")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert probe_pano.main([*base, str(tmp_path / "train"), "--grid", "4"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--grid '4'" in err
