@@ -27,9 +27,9 @@ def test_privileged_policy_fits_and_its_first_chunk_follows_the_expert(tmp_path)
     run = tmp_path / "run"
     rc = train.main(
         ["--config", "cpu_pi05_move_pen", "--no-progress", f"data.dataset={data}",
-         "data.privileged_state=true", "batch_size_per_device=8", "num_train_steps=600",
-         "optimizer.peak_lr=3e-3", "optimizer.warmup_steps=20", "optimizer.decay_steps=600",
-         "save_every=600", "log_every=50", f"checkpoint_dir={run}"]
+         "data.privileged_state=true", "batch_size_per_device=8", "num_train_steps=300",
+         "optimizer.peak_lr=3e-3", "optimizer.warmup_steps=20", "optimizer.decay_steps=300",
+         "save_every=300", "log_every=50", f"checkpoint_dir={run}"]
     )  # fmt: skip
     assert rc == 0
     losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
