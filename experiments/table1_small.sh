@@ -5,7 +5,9 @@
 # models this small leave a GPU mostly idle, so concurrent runs cost little more than one), then
 # evaluate each in closed loop (plain-MuJoCo twins, cameras and policy on the GPU) unless EVAL=0.
 # `priv` is the privileged-state pi05 (object positions in the state's padding): the check that
-# the learner itself works. TIER picks the recipe: `small` (≈ 6-9 M parameters, 56² local
+# the learner itself works. `panovla_pre` is PanoVLA with the paper's panorama encoder recipe:
+# pretrained on these episodes' ERP segmentation and depth (experiments.pretrain_pano,
+# PRETRAIN_STEPS steps) and frozen; its training starts once the pretraining is done. TIER picks the recipe: `small` (≈ 6-9 M parameters, 56² local
 # views, 64×128 ERP) or `cpu` (the 2-core CPU recipe, 28² views, 16×32 ERP, here for more steps
 # than a CPU gives). With PACK=DIR each run directory (assets, latest checkpoint) is packed into
 # DIR/<method>.tar.gz, one file per method, to bring back from a machine that keeps no disk
@@ -25,10 +27,11 @@ EVAL=${EVAL:-1}
 TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-420}
 SAVE_EVERY=${SAVE_EVERY:-$(( (STEPS + 3) / 4 ))}  # a run cut at TRAIN_TIMEOUT keeps its last save
 METHODS=${METHODS:-priv pi05 panovla pi05_pano pi05_stacked_pano}
+PRETRAIN_STEPS=${PRETRAIN_STEPS:-1000}
 PY=${PY:-python3}
 case "$TIER" in
-  small) tier_image=56 tier_pano=64 tier_grid=4,8 ;;
-  cpu) tier_image=28 tier_pano=16 tier_grid=2,4 ;;
+  small) tier_image=56 tier_pano=64 tier_grid=4,8 tier_encoder=small ;;
+  cpu) tier_image=28 tier_pano=16 tier_grid=2,4 tier_encoder=tiny ;;
   *) echo "TIER must be small or cpu, got $TIER" >&2; exit 2 ;;
 esac
 # IMAGE (local views' side), PANO_H (ERP height) and GRID (the panorama adapter's pooled
@@ -60,17 +63,25 @@ n=$(wc -w <<<"$METHODS")
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
 # TRAIN_UNTIL (epoch seconds) ends training at a wall-clock deadline, whatever collection took.
 if [ -n "${TRAIN_UNTIL:-}" ]; then TRAIN_TIMEOUT=$((TRAIN_UNTIL - $(date +%s))); fi
+T_TRAIN=$(date +%s)  # a run that waits for its pretraining gets what is left of TRAIN_TIMEOUT
 pids=()
 for m in $METHODS; do
-  cfg=$m extra=()
+  cfg=$m extra=() before=true
   if [ "$m" = priv ]; then cfg=pi05 extra=(data.privileged_state=true); fi
+  if [ "$m" = panovla_pre ]; then
+    cfg=panovla extra=("pano_encoder=$D/pano_encoder" frozen=pano_encoder)
+    before="$PY -m experiments.pretrain_pano --data $D/data --out $D/pano_encoder --variant \
+      $tier_encoder --pano-height $PANO_H --steps $PRETRAIN_STEPS --batch 32 --max-frames 4000 \
+      --save-every $PRETRAIN_STEPS --overwrite"
+  fi
   step "train ${TIER}_${cfg}_move_pen ($m) for $STEPS steps (log $D/train_$m.log)"
-  timeout "$TRAIN_TIMEOUT" $PY -m experiments.train --config "${TIER}_${cfg}_move_pen" \
+  { $before && timeout "$((TRAIN_TIMEOUT - $(date +%s) + T_TRAIN))" $PY -m experiments.train \
+    --config "${TIER}_${cfg}_move_pen" \
     --no-progress "data.dataset=$D/data" "model.pano_size=$PANO_H,$((2 * PANO_H))" \
     "model.image_size=$IMAGE,$IMAGE" "model.pano_token_grid=$GRID" "num_train_steps=$STEPS" \
     "optimizer.decay_steps=$STEPS" "save_every=$SAVE_EVERY" "checkpoint_dir=$D/$m" \
-    "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" "${extra_all[@]}" \
-    >"$D/train_$m.log" 2>&1 &
+    "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" "${extra_all[@]}"; \
+  } >"$D/train_$m.log" 2>&1 &
   pids+=($!)
 done
 i=0
@@ -90,10 +101,11 @@ for m in $METHODS; do
   fi
   if [ -n "${PACK:-}" ]; then
     mkdir -p "$PACK"
-    last=$(ls "$D/$m/checkpoints" | sort -n | tail -1)
+    last=$(ls "$D/$m/checkpoints" | sort -n | tail -1) also=()
+    if [ "$m" = panovla_pre ]; then also=(pano_encoder/encoder.json pano_encoder/predictions.png); fi
     # What evaluation and serving read (params, meta), not the optimizer moments (2x params).
     tar -czf "$PACK/$m.tar.gz" -C "$D" --exclude opt_state "$m/assets" "$m/run.json" \
-      "$m/metrics.jsonl" "$m/checkpoints/$last" && step "packed $m (step $last): $(du -h "$PACK/$m.tar.gz" | cut -f1)"
+      "$m/metrics.jsonl" "$m/checkpoints/$last" "${also[@]}" && step "packed $m (step $last): $(du -h "$PACK/$m.tar.gz" | cut -f1)"
   fi
 done
 step done
