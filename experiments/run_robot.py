@@ -181,6 +181,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="end the episode as a fault after this long without a fresh chunk (default 30)",
     )
     p.add_argument("--client", choices=("auto", "openpi", "builtin"), default="auto")
+    p.add_argument(
+        "--connect-timeout", type=float, default=30.0, metavar="S",
+        help="how long the builtin client waits for the server at start-up (default 30: a "
+        "server may still be loading its checkpoint)",
+    )  # fmt: skip
     p.add_argument("--no-realtime", action="store_true", help="do not pace ticks to 25 Hz")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json-out", default=None, help="write the report as JSON here")
@@ -258,7 +263,9 @@ def main(argv=None) -> int:
     if args.check:
         return _check(args.robot)
     try:
-        client, client_name = make_client(args.server, args.client)
+        client, client_name = make_client(
+            args.server, args.client, connect_timeout=args.connect_timeout
+        )
     except ImportError as e:
         print(f"error: --client openpi: openpi_client is not importable here ({e}); it pins "
               "numpy < 2, see `make openpi-client-venv`; or use --client builtin",

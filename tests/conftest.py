@@ -4,9 +4,24 @@ Compilation dominates the suite's time, not execution: XLA's cheapest backend op
 level roughly halves it. It is set before JAX is imported, and subprocesses started by tests
 inherit it. Production code keeps XLA's defaults. (The rbg PRNG would compile faster still,
 but its draws change under vmap, which the batched-vs-single env agreement relies on.)
+
+Many tests compile the same functions again (each `experiments.train` run builds its own jitted
+step), so the run keeps a persistent compilation cache: a fresh directory per `pytest`
+invocation (no run sees another's executables), made before the workers start, so both workers
+and the subprocesses of their tests share it. An entry read while another process is still
+writing it fails to decode, and JAX then compiles anew with a warning.
 """
 
+import atexit
 import os
+import shutil
+import tempfile
 
 _FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_XLA}".strip()
+
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _CACHE = tempfile.mkdtemp(prefix="panovla-test-xla-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")

@@ -143,9 +143,11 @@ def test_bad_flags_are_usage_errors(flags, message, capsys):
 
 
 def test_unreachable_server_is_one_line(capsys):
+    t0 = time.monotonic()
     rc = run_robot.main(["--server", "ws://127.0.0.1:9", "--dry-run", "--prompt", "x",
-                         "--client", "builtin"])  # fmt: skip
+                         "--client", "builtin", "--connect-timeout", "1"])  # fmt: skip
     assert rc == 1
+    assert time.monotonic() - t0 < 10  # --connect-timeout bounds the wait (default 30 s)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: cannot reach the policy server")
 

@@ -70,6 +70,49 @@ def test_cudnn_path_gets_a_mask_with_no_empty_row(monkeypatch):
     np.testing.assert_allclose(np.asarray(out)[input_mask], np.asarray(ref)[input_mask], atol=1e-5)
 
 
+def test_auto_attention_picks_the_measured_winner_for_each_pass():
+    bf16, f32 = jnp.bfloat16, jnp.float32
+    # A whole pass (training, the prefix fill) on a GPU in bf16: cuDNN; queries over a longer
+    # cache (a flow step's actions): the einsum; float32 or a CPU: the einsum.
+    assert gemma.choose_attention("auto", "gpu", bf16, 968, 968) == "cudnn"
+    assert gemma.choose_attention("auto", "gpu", bf16, 32, 1000) == "einsum"
+    assert gemma.choose_attention("auto", "gpu", f32, 968, 968) == "einsum"
+    assert gemma.choose_attention("auto", "cpu", bf16, 968, 968) == "einsum"
+    assert gemma.choose_attention("xla", "cpu", f32, 3, 9) == "xla"  # a named kernel is kept
+    assert siglip.choose_attention("auto", "gpu", "bfloat16") == "cudnn"
+    assert siglip.choose_attention("auto", "gpu", "float32") == "einsum"
+    assert siglip.choose_attention("auto", "cpu", "bfloat16") == "einsum"
+
+
+def test_auto_attention_on_a_gpu_calls_cudnn_for_a_whole_pass_only(monkeypatch):
+    input_mask, ar = _layout()
+    mask = gemma.make_attn_mask(input_mask, ar)
+    seen = []
+    real_dpa = jax.nn.dot_product_attention
+
+    def spy(q, k, v, *, mask, scale, implementation):
+        seen.append(implementation)
+        return real_dpa(q, k, v, mask=mask, scale=scale, implementation="xla")
+
+    monkeypatch.setattr(jax.nn, "dot_product_attention", spy)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    q, k, v = (x.astype(jnp.bfloat16) for x in _qkv(4))
+    gemma.attention(q, k, v, mask, "auto")
+    assert seen == ["cudnn"]
+    gemma.attention(q[:, -3:], k, v, mask[:, -3:], "auto")  # 3 queries over 12 cached keys
+    assert seen == ["cudnn"]
+
+
+def test_auto_attention_on_the_cpu_is_the_reference():
+    input_mask, ar = _layout()
+    mask = gemma.make_attn_mask(input_mask, ar)
+    q, k, v = _qkv(5)
+    np.testing.assert_array_equal(
+        np.asarray(gemma.attention(q, k, v, mask, "auto")),
+        np.asarray(gemma.attention(q, k, v, mask, "einsum")),
+    )
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
 def test_xla_attention_equals_the_reference_on_real_rows_with_gradients(dtype):
     input_mask, ar = _layout()

@@ -195,7 +195,24 @@ def apply_rope(x: Array, positions: Array, max_wavelength: int = ROPE_MAX_WAVELE
     return rotated.astype(x.dtype)
 
 
-ATTENTION_IMPLEMENTATIONS = ("einsum", "xla", "cudnn")
+ATTENTION_IMPLEMENTATIONS = ("auto", "einsum", "xla", "cudnn")
+FUSED_DTYPES = (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))  # what cuDNN's flash kernel takes
+
+
+def choose_attention(implementation: str, backend: str, dtype, t: int, s: int) -> str:
+    """The kernel "auto" stands for, by where and what it runs (other names pass through).
+
+    Measured on H100/H200 (experiments/BENCHMARKS.md, rounds 2-4): cuDNN's flash kernel wins
+    attention over a whole pass (t == s: a training pass, the sampler's prefix fill; the PanoVLA
+    step −8.6%, pi05 fwd+bwd −8.6..−8.9%) and loses few queries over a longer cache (t < s: the
+    32 action queries of each flow step, 5.3x the einsum's time, +18.7 ms per chunk). It takes
+    bf16/fp16 only and runs only on a GPU, so float32 models and the CPU get the einsum.
+    """
+    if implementation != "auto":
+        return implementation
+    if backend in ("gpu", "cuda") and jnp.dtype(dtype) in FUSED_DTYPES and t == s:
+        return "cudnn"
+    return "einsum"
 
 
 def open_empty_rows(mask: Array) -> Array:
@@ -214,7 +231,8 @@ def attention(q: Array, k: Array, v: Array, mask: Array, implementation: str = "
     """Grouped-query attention of all tokens of a pass.
 
     q: [b, t, n, h] (post-RoPE), k, v: [b, s, k, h] (post-RoPE keys), mask: [b, t, s] bool.
-    Returns [b, t, n, h] in v's dtype. "einsum" is the reference path (float32 logits scaled by
+    Returns [b, t, n, h] in v's dtype. "auto" picks one of the others, see `choose_attention`.
+    "einsum" is the reference path (float32 logits scaled by
     h**-0.5, masked logits set to a large negative value); "xla" / "cudnn" call
     jax.nn.dot_product_attention with that implementation ("cudnn": the fused flash kernel,
     bf16/fp16 inputs only, the mask passed as an additive bias). On real query rows all three
@@ -224,6 +242,7 @@ def attention(q: Array, k: Array, v: Array, mask: Array, implementation: str = "
     b, t, n, h = q.shape
     num_kv = k.shape[2]
     scale = h**-0.5
+    implementation = choose_attention(implementation, jax.default_backend(), q.dtype, t, k.shape[1])
     if implementation == "einsum":
         q = q.reshape(b, t, num_kv, n // num_kv, h)
         logits = jnp.einsum("btkgh,bskh->bkgts", q, k, preferred_element_type=jnp.float32)
@@ -463,7 +482,7 @@ class Module(nn.Module):
     embed_dtype: str = "bfloat16"  # compute dtype of activations (params are stored float32)
     remat: bool = True  # rematerialise each scanned layer in the backward pass
     remat_policy: str = "nothing_saveable"  # name in jax.checkpoint_policies, used when remat
-    attn_impl: str = "einsum"  # attention implementation, see `attention`
+    attn_impl: str = "auto"  # attention implementation, see `attention`
     # Layers per iteration of the layer scan (1 = a loop; depth = straight-line code, which
     # trades compile time for fewer loop steps and static weight slices at small batch).
     scan_unroll: int = 1

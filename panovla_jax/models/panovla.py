@@ -75,8 +75,10 @@ class ModelConfig:
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     remat: bool = True  # rematerialise scanned layers in the backward pass
     remat_policy: str = "nothing_saveable"  # jax.checkpoint_policies name for the scanned layers
-    attn_impl: str = "einsum"  # attention kernel: "einsum" (reference), "xla" or "cudnn"
-    vision_attn_impl: str = "einsum"  # SigLIP's attention: "einsum" (flax's), "xla" or "cudnn"
+    # Attention kernels: "auto" (the measured winner where it runs: gemma.choose_attention,
+    # siglip.choose_attention; the einsum on a CPU), "einsum" (the reference), "xla", "cudnn".
+    attn_impl: str = "auto"  # Gemma's
+    vision_attn_impl: str = "auto"  # SigLIP's ("einsum" there is flax's)
     # Sampling runs the Gemma layer stack as straight-line code instead of a loop over layers:
     # static weight slices instead of per-layer copies; training passes always loop.
     inference_unroll: bool = True

@@ -26,8 +26,18 @@ import numpy as np
 Array = jax.Array
 
 # "einsum": flax's default attention (the reference); "xla" / "cudnn": the named implementation
-# of jax.nn.dot_product_attention ("cudnn" is the fused flash kernel, bf16/fp16 only).
-ATTENTION_IMPLEMENTATIONS = ("einsum", "xla", "cudnn")
+# of jax.nn.dot_product_attention ("cudnn" is the fused flash kernel, bf16/fp16 only); "auto":
+# cuDNN on a GPU in bf16/fp16 (it won SigLIP's kernel 2.5x forward and 1.5x forward+backward,
+# and sampling by 0.49 ms: experiments/BENCHMARKS.md), else flax's.
+ATTENTION_IMPLEMENTATIONS = ("auto", "einsum", "xla", "cudnn")
+
+
+def choose_attention(implementation: str, backend: str, dtype) -> str:
+    """The kernel "auto" stands for on this backend and matmul dtype (others pass through)."""
+    if implementation != "auto":
+        return implementation
+    fused = backend in ("gpu", "cuda") and jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16)
+    return "cudnn" if fused else "einsum"
 
 
 def _fused_attention(query: Array, key: Array, value: Array, *, implementation: str) -> Array:
@@ -105,17 +115,16 @@ class Encoder1DBlock(nn.Module):
     dropout: float  # dropout rate after attention and MLP
     deterministic: bool  # True disables dropout (inference)
     dtype_mm: str  # matmul dtype
-    attn_impl: str = "einsum"  # one of ATTENTION_IMPLEMENTATIONS
+    attn_impl: str = "auto"  # one of ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, x: Array) -> tuple[Array, None]:
         """x: [b, n, c] -> ([b, n, c], None); the None is nn.scan's (empty) per-step output."""
         y = nn.LayerNorm(dtype=self.dtype_mm)(x)
         fused = {}
-        if self.attn_impl != "einsum":
-            fused["attention_fn"] = functools.partial(
-                _fused_attention, implementation=self.attn_impl
-            )
+        impl = choose_attention(self.attn_impl, jax.default_backend(), self.dtype_mm)
+        if impl != "einsum":
+            fused["attention_fn"] = functools.partial(_fused_attention, implementation=impl)
         y = nn.MultiHeadDotProductAttention(
             num_heads=self.num_heads,
             kernel_init=nn.initializers.xavier_uniform(),
@@ -143,7 +152,7 @@ class Encoder(nn.Module):
     remat: bool  # rematerialise each block in the backward pass
     remat_policy: str  # name in jax.checkpoint_policies
     dtype_mm: str  # matmul dtype
-    attn_impl: str = "einsum"  # one of ATTENTION_IMPLEMENTATIONS
+    attn_impl: str = "auto"  # one of ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -189,7 +198,7 @@ class Module(nn.Module):
     remat: bool = True  # rematerialise each encoder block
     remat_policy: str = "nothing_saveable"  # name in jax.checkpoint_policies
     dtype_mm: str = "bfloat16"  # matmul dtype inside the encoder and head
-    attn_impl: str = "einsum"  # attention kernel, one of ATTENTION_IMPLEMENTATIONS
+    attn_impl: str = "auto"  # attention kernel, one of ATTENTION_IMPLEMENTATIONS
 
     @nn.compact
     def __call__(self, image: Array, train: bool = False) -> tuple[Array, dict[str, Array]]:
