@@ -3,6 +3,7 @@
 Pipeline (grain ``MapDataset``, so every position is addressable and resumable):
 
     FrameSource (random access over all shards)
+      → [early-frame repeats]             optional: each episode's first frames several times
       → shuffle(seed)                     global permutation, a different one each epoch
       → [shard_index::shard_count]        this JAX process's slice of every epoch
       → repeat(num_epochs)
@@ -110,6 +111,37 @@ class FrameSource:
         return f"FrameSource({self._dataset.root}, horizon={self._horizon})"
 
 
+class RepeatEarlyFrames:
+    """A FrameSource whose episodes' first ``frames`` frames each appear ``repeat`` times.
+
+    Why: a policy's first decision (Move Pen: which way to turn) is made in a few frames per
+    episode; after them the state's heading gives the answer away, so in a uniform sample the
+    loss barely asks for it. Index i < len(source) is source frame i; the rest are the repeats,
+    in a fixed order (the shuffle after this mixes them).
+    """
+
+    def __init__(self, source: FrameSource, frames: int, repeat: int):
+        if frames < 1 or repeat < 2:
+            raise ValueError(
+                f"early frames need frames >= 1 and repeat >= 2, got {frames}, {repeat}"
+            )
+        self._source = source
+        early = [
+            ep["start"] + i for ep in source._episodes for i in range(min(frames, ep["length"]))
+        ]
+        extra = np.repeat(np.asarray(early, np.int64), repeat - 1)
+        self._index = np.concatenate([np.arange(len(source), dtype=np.int64), extra])
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __getitem__(self, index: int) -> dict:
+        return self._source[int(self._index[int(index)])]
+
+    def __repr__(self) -> str:
+        return f"RepeatEarlyFrames({self._source!r}, {len(self)} records)"
+
+
 def _decode_reductions(ds: Dataset, image_size, pano_size) -> dict[str, int]:
     """Per view, the smallest JPEG decode scale that the model resolution still allows."""
     out = {}
@@ -206,6 +238,8 @@ def make_loader(
     num_epochs: int | None = None,
     include_ids: bool = False,
     privileged: bool = False,
+    early_frames: int = 0,
+    early_repeat: int = 1,
 ) -> Loader:
     """Batches of one JAX process's shard of a dataset (see the module docstring).
 
@@ -216,6 +250,8 @@ def make_loader(
     include_ids adds batch["ids"] = {"index", "episode_index", "frame_index"}: int64 [B], for
     bookkeeping (evaluation, debugging); the model ignores it. privileged feeds each frame's
     PRIVILEGED_EXTRA into the state's padding (the learning diagnostic; simulated data only).
+    early_frames/early_repeat: each episode's first early_frames frames appear early_repeat
+    times per epoch (`RepeatEarlyFrames`; 0 / 1: every frame once).
     """
     root = Path(dataset_root)
     if batch_size < 1:
@@ -245,6 +281,8 @@ def make_loader(
     source = FrameSource(
         root, action_horizon, transform.image_size, transform.pano_size, privileged=privileged
     )
+    if early_frames > 0 and early_repeat > 1:
+        source = RepeatEarlyFrames(source, early_frames, early_repeat)
     if len(source) < shard_count:
         raise ValueError(f"{root}: {len(source)} frames cannot be split over {shard_count} shards")
     ds = grain.MapDataset.source(source).shuffle(seed=seed)[shard_index::shard_count]
@@ -269,6 +307,8 @@ def make_loader(
         "action_horizon": action_horizon,
         "augment": augment,
         "num_workers": num_workers,
+        "early_frames": early_frames,
+        "early_repeat": early_repeat,
     }
     return Loader(it, description)
 
@@ -361,5 +401,7 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         augment=data.augment,
         num_workers=data.num_workers,
         privileged=data.privileged_state,
+        early_frames=data.early_frames,
+        early_repeat=data.early_repeat,
     )
     return loader, norm_stats

@@ -52,6 +52,11 @@ def make_data(cfg: TrainConfig, local_batch_size: int):
         raise configs.ConfigError(
             f"data.source must be 'dataset' or 'synthetic', got {cfg.data.source!r}"
         )
+    if cfg.data.early_frames < 0 or cfg.data.early_repeat < 1:
+        raise configs.ConfigError(
+            "data.early_frames must be >= 0 and data.early_repeat >= 1, got "
+            f"{cfg.data.early_frames} and {cfg.data.early_repeat}"
+        )
     from data_pipeline import loader as loader_lib
 
     return loader_lib.loader_for_training(cfg, local_batch_size)

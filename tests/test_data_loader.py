@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import DatasetWriter
-from data_pipeline.loader import make_loader
+from data_pipeline.loader import FrameSource, RepeatEarlyFrames, make_loader
 from data_pipeline.manifest import (
     MANIFEST_NAME,
     NORM_STATS_NAME,
@@ -301,3 +301,22 @@ def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp
     for root, message in cases:
         with pytest.raises(DatasetError, match=message):
             loader_for_training(Cfg(Data(dataset=str(root), tokenizer=tok)), 2)
+
+
+def test_early_frames_repeat_within_each_epoch(dataset):
+    # One epoch, batch 1: which (episode, frame) pairs it holds, how often, and in what order.
+    kwargs = dict(COMMON, batch_size=1, seed=3, num_epochs=1, include_ids=True)
+    order = []
+    loader = make_loader(dataset, early_frames=2, early_repeat=3, **kwargs)
+    for b in loader:
+        order.append((int(b["ids"]["episode_index"][0]), int(b["ids"]["frame_index"][0])))
+    loader.close()
+    lengths = (30, 17, 23, 20)
+    assert len(order) == sum(lengths) + len(lengths) * 2 * 2
+    for e, n in enumerate(lengths):
+        assert [order.count((e, f)) for f in range(n)] == [3, 3] + [1] * (n - 2)
+    # The repeats are shuffled in with the rest, not appended at the epoch's end.
+    early = [i for i, (_, f) in enumerate(order) if f < 2]
+    assert min(early) < len(order) // 4 and max(early) > 3 * len(order) // 4
+    with pytest.raises(ValueError, match="early frames need"):
+        RepeatEarlyFrames(FrameSource(dataset, 8), frames=2, repeat=1)
