@@ -16,6 +16,8 @@
 #   bash experiments/table1_small.sh [OUT_DIR]
 #   TIER=cpu STEPS=12000 EVAL=0 PACK=$OUT METHODS="priv panovla" bash ... /tmp/t1
 #   TIER=cpu PANO_H=64 GRID=4,8 bash ...        (the CPU recipe with a 64x128 ERP)
+#   METHODS="panovla_pre early=panovla_pre" EXTRA_early="data.early_frames=4 data.early_repeat=20"
+#                                               (NAME=METHOD: METHOD's run with EXTRA_NAME added)
 set -uo pipefail
 D=${1:-runs/table1_small}
 TIER=${TIER:-small}
@@ -63,16 +65,32 @@ n=$(wc -w <<<"$METHODS")
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-$(python3 -c "print(round(0.9 / $n, 3))")}
 # TRAIN_UNTIL (epoch seconds) ends training at a wall-clock deadline, whatever collection took.
 if [ -n "${TRAIN_UNTIL:-}" ]; then TRAIN_TIMEOUT=$((TRAIN_UNTIL - $(date +%s))); fi
-T_TRAIN=$(date +%s)  # a run that waits for its pretraining gets what is left of TRAIN_TIMEOUT
+T_TRAIN=$(date +%s)  # a run that waits for the pretraining gets what is left of TRAIN_TIMEOUT
+# One pretraining of the panorama encoder for every run based on panovla_pre, in the background;
+# those runs wait for its flag file (pretrain.done, or pretrain.failed: they stop).
+rm -f "$D/pretrain.done" "$D/pretrain.failed"
+if grep -qw panovla_pre <<<"$METHODS"; then
+  step "pretrain the panorama encoder, $PRETRAIN_STEPS steps (log $D/pretrain.log)"
+  { $PY -m experiments.pretrain_pano --data "$D/data" --out "$D/pano_encoder" \
+      --variant "$tier_encoder" --pano-height "$PANO_H" --steps "$PRETRAIN_STEPS" --batch 32 \
+      --max-frames 4000 --save-every "$PRETRAIN_STEPS" --overwrite >"$D/pretrain.log" 2>&1 \
+      && touch "$D/pretrain.done" || touch "$D/pretrain.failed"; } &
+fi
+wait_pretrain() {
+  until [ -e "$D/pretrain.done" ] || [ -e "$D/pretrain.failed" ]; do sleep 2; done
+  [ -e "$D/pretrain.done" ] || { echo "the pretraining failed: $D/pretrain.log"; return 1; }
+}
 pids=()
-for m in $METHODS; do
-  cfg=$m extra=() before=true
-  if [ "$m" = priv ]; then cfg=pi05 extra=(data.privileged_state=true); fi
-  if [ "$m" = panovla_pre ]; then
-    cfg=panovla extra=("pano_encoder=$D/pano_encoder" frozen=pano_encoder)
-    before="$PY -m experiments.pretrain_pano --data $D/data --out $D/pano_encoder --variant \
-      $tier_encoder --pano-height $PANO_H --steps $PRETRAIN_STEPS --batch 32 --max-frames 4000 \
-      --save-every $PRETRAIN_STEPS --overwrite"
+names=()
+for spec in $METHODS; do
+  m=${spec%%=*} base=${spec#*=}  # NAME=METHOD, or METHOD alone
+  names+=("$m")
+  v="EXTRA_$m"
+  read -r -a extra_own <<<"${!v:-}"
+  cfg=$base extra=() before=true
+  if [ "$base" = priv ]; then cfg=pi05 extra=(data.privileged_state=true); fi
+  if [ "$base" = panovla_pre ]; then
+    cfg=panovla extra=("pano_encoder=$D/pano_encoder" frozen=pano_encoder) before=wait_pretrain
   fi
   step "train ${TIER}_${cfg}_move_pen ($m) for $STEPS steps (log $D/train_$m.log)"
   { $before && timeout "$((TRAIN_TIMEOUT - $(date +%s) + T_TRAIN))" $PY -m experiments.train \
@@ -80,18 +98,19 @@ for m in $METHODS; do
     --no-progress "data.dataset=$D/data" "model.pano_size=$PANO_H,$((2 * PANO_H))" \
     "model.image_size=$IMAGE,$IMAGE" "model.pano_token_grid=$GRID" "num_train_steps=$STEPS" \
     "optimizer.decay_steps=$STEPS" "save_every=$SAVE_EVERY" "checkpoint_dir=$D/$m" \
-    "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" "${extra_all[@]}"; \
+    "data.num_workers=${WORKERS:-0}" overwrite=true "${extra[@]}" "${extra_all[@]}" \
+    "${extra_own[@]}"; \
   } >"$D/train_$m.log" 2>&1 &
   pids+=($!)
 done
 i=0
-for m in $METHODS; do
+for m in "${names[@]}"; do
   if wait "${pids[$i]}"; then step "train $m done: $(grep '"step"' "$D/train_$m.log" | tail -1)"
   else step "train $m failed or timed out:"; tail -3 "$D/train_$m.log"; fi
   i=$((i + 1))
 done
 
-for m in $METHODS; do
+for m in "${names[@]}"; do
   [ -d "$D/$m/checkpoints" ] || continue
   if [ "$EVAL" = 1 ]; then
     step "closed loop $m: $TRIALS trials per setting"
@@ -102,7 +121,7 @@ for m in $METHODS; do
   if [ -n "${PACK:-}" ]; then
     mkdir -p "$PACK"
     last=$(ls "$D/$m/checkpoints" | sort -n | tail -1) also=()
-    if [ "$m" = panovla_pre ]; then also=(pano_encoder/encoder.json pano_encoder/predictions.png); fi
+    if [ -e "$D/pretrain.done" ]; then also=(pano_encoder/encoder.json pano_encoder/predictions.png); fi
     # What evaluation and serving read (params, meta), not the optimizer moments (2x params).
     tar -czf "$PACK/$m.tar.gz" -C "$D" --exclude opt_state "$m/assets" "$m/run.json" \
       "$m/metrics.jsonl" "$m/checkpoints/$last" "${also[@]}" && step "packed $m (step $last): $(du -h "$PACK/$m.tar.gz" | cut -f1)"
