@@ -6,7 +6,9 @@
 Each cell trains a policy (`experiments.train`, resuming a cell that was already trained) and
 evaluates it in closed loop (`experiments.evaluate`). Writes `ablation.md` (the table, with
 Wilson 95% intervals), `ablation.json` and `ablation.png`. `--base-config debug` with
-`--experts tiny_pano` runs the whole grid on tiny variants (CPU).
+`--experts tiny_pano` runs the whole grid on tiny variants (CPU). `--base-config
+cpu_panovla_<task>` runs Table II at the CPU tier: the experts default to tiny_pano_50m ..
+tiny_pano_300m, in the full sizes' pattern (8 cells of about 25 minutes each on 2 cores).
 """
 
 from __future__ import annotations
@@ -73,7 +75,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", required=True, choices=configs.TASKS)
     p.add_argument("--data", default="", help="dataset root (default: the config's)")
-    p.add_argument("--experts", nargs="+", default=[f"pano_{s}" for s in configs.PANO_EXPERT_SIZES])
+    p.add_argument(
+        "--experts", nargs="+", default=None,
+        help="panorama-expert variants (default: pano_50m..pano_300m; with a cpu_ base config "
+        "their CPU-tier twins tiny_pano_50m..tiny_pano_300m)",
+    )  # fmt: skip
     p.add_argument(
         "--encoders", nargs="+", default=["ours", "siglip"], choices=sorted(ENCODER_METHODS)
     )
@@ -93,6 +99,11 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/ablate")
     p.add_argument("overrides", nargs="*", help="field=value overrides for every cell")
     args = p.parse_args(argv)
+    if args.experts is None:
+        cpu = args.base_config.startswith("cpu_")
+        args.experts = list(
+            configs.CPU_PANO_EXPERTS if cpu else (f"pano_{s}" for s in configs.PANO_EXPERT_SIZES)
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     siglip_experts = args.siglip_experts

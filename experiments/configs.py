@@ -28,6 +28,9 @@ from sim import tasks as task_registry
 
 TASKS = tuple(task_registry.TASKS)  # the per-task configs follow the simulator's task registry
 PANO_EXPERT_SIZES = ("50m", "100m", "200m", "300m")
+# The same grid at the CPU tier (`experiments.ablate --base-config cpu_panovla_<task> --experts
+# ...`): gemma.VARIANTS in the full sizes' pattern.
+CPU_PANO_EXPERTS = tuple(f"tiny_pano_{size}" for size in PANO_EXPERT_SIZES)
 
 
 TINY_MODEL = ModelConfig(

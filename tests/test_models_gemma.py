@@ -349,3 +349,18 @@ def test_config_errors_are_clear():
     with pytest.raises(ValueError, match="attention implementation"):
         gemma.Module(configs=[c("tiny_vlm")], adarms=[False], attn_impl="flash")
     assert c("dummy") == gemma.GemmaConfig(64, 4, 128, 8, 1, 16)
+
+
+def test_cpu_ablation_experts_follow_the_full_sizes_pattern_and_combine():
+    from experiments import configs as train_configs
+
+    sizes = train_configs.PANO_EXPERT_SIZES
+    full = [gemma.get_config(f"pano_{s}") for s in sizes]
+    tiny = [gemma.get_config(v) for v in train_configs.CPU_PANO_EXPERTS]
+    for field in ("width", "mlp_dim"):
+        assert [getattr(c, field) / getattr(full[1], field) for c in full] == [
+            getattr(c, field) / getattr(tiny[1], field) for c in tiny
+        ]
+    base = [gemma.get_config("tiny_vlm"), gemma.get_config("mini_action")]
+    for c in tiny:
+        gemma.validate_experts([*base, c], [False, True, False])

@@ -84,6 +84,12 @@ VARIANTS: dict[str, GemmaConfig] = {
     "tiny_pano": GemmaConfig(48, 2, 96, 2, 1, 16),
     # A wider action expert in the tiny geometry: the CPU recipe's (experiments/RESULTS.md).
     "mini_action": GemmaConfig(128, 2, 512, 2, 1, 16),
+    # The expert-size ablation at the CPU tier: pano_50m..pano_300m's pattern (widths 1:2:4:4,
+    # MLP 1:1:1:2) around tiny_pano as the 100M point; 9, 18, 37, 65 K parameters a layer.
+    "tiny_pano_50m": GemmaConfig(24, 2, 96, 2, 1, 16),
+    "tiny_pano_100m": GemmaConfig(48, 2, 96, 2, 1, 16),
+    "tiny_pano_200m": GemmaConfig(96, 2, 96, 2, 1, 16),
+    "tiny_pano_300m": GemmaConfig(96, 2, 192, 2, 1, 16),
 }
 
 
