@@ -361,7 +361,8 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
     :class:`~data_pipeline.manifest.DatasetError` naming the path and what to do: the one type
     a CLI catches and prints.
 
-    Reads ``cfg.data`` (dataset, norm_stats, tokenizer, num_workers, augment), ``cfg.model``
+    Reads ``cfg.data`` (dataset, norm_stats, tokenizer, num_workers, augment, and
+    early_frames / early_repeat where it has them), ``cfg.model``
     (image_size, pano_size, action_horizon, action_dim, max_token_len) and ``cfg.seed``.
     Empty paths default to ``<dataset>/norm_stats.json`` and ``<dataset>/tokenizer.model``.
     """
@@ -401,7 +402,7 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         augment=data.augment,
         num_workers=data.num_workers,
         privileged=data.privileged_state,
-        early_frames=data.early_frames,
-        early_repeat=data.early_repeat,
+        early_frames=getattr(data, "early_frames", 0),
+        early_repeat=getattr(data, "early_repeat", 1),
     )
     return loader, norm_stats
