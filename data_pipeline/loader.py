@@ -81,6 +81,11 @@ class FrameSource:
         self._episodes = self._dataset.episodes
         self._reduce = _decode_reductions(self._dataset, image_size, pano_size)
 
+    @property
+    def episodes(self) -> list[dict]:
+        """The dataset's episodes ("start", "length", ...), in record order."""
+        return self._episodes
+
     def __len__(self) -> int:
         return self._dataset.num_frames
 
@@ -127,7 +132,7 @@ class RepeatEarlyFrames:
             )
         self._source = source
         early = [
-            ep["start"] + i for ep in source._episodes for i in range(min(frames, ep["length"]))
+            ep["start"] + i for ep in source.episodes for i in range(min(frames, ep["length"]))
         ]
         extra = np.repeat(np.asarray(early, np.int64), repeat - 1)
         self._index = np.concatenate([np.arange(len(source), dtype=np.int64), extra])
