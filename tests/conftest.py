@@ -25,3 +25,27 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+# The heaviest files first (seconds on the 2-core VM, summed over a file's tests, 2026-12-18).
+# `--dist loadfile` gives each worker a whole file at a time, in collection order once xdist's
+# reorder by test count is off (the Makefile's --no-loadscope-reorder): longest first keeps the
+# two workers' last files short, instead of one worker finishing minutes after the other.
+HEAVIEST_FILES = (
+    "test_models_panovla.py",  # 248
+    "test_training.py",  # 150
+    "test_experiments_evaluate.py",  # 148
+    "test_experiments_train.py",  # 144
+    "test_privileged_learning.py",  # 109
+    "test_models_fast_paths.py",  # 104
+    "test_sim_env.py",  # 89
+    "test_sim_experts.py",  # 73
+    "test_experiments_run_robot.py",  # 72
+    "test_sim_render.py",  # 70
+    "test_experiments_pretrain_pano.py",  # 68
+    "test_sim_replay.py",  # 43
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVIEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
