@@ -33,6 +33,7 @@ from panovla_jax.models import pano_encoder
 from panovla_jax.models import pano_encoder_checkpoint as enc_ckpt
 from panovla_jax.training import checkpoint, train_state
 from panovla_jax.training.optimizer import OptimizerConfig, make_optimizer
+from sim.scene import SEG_CLASSES
 
 CHECKPOINTS = "checkpoints"  # the pretraining's own train-state checkpoints, beside params/
 
@@ -93,12 +94,15 @@ def train(
     save_every: int = 100,
     overwrite: bool = False,
     run_config: dict | None = None,
+    class_weights: np.ndarray | None = None,
 ):
     """Pretrain with the trainer's optimizer (``training.optimizer``, warmup then constant lr),
     train state and checkpoints: with ``run_dir`` a step is saved every ``save_every`` steps
     and at the end under ``<run_dir>/checkpoints``, and a rerun of the same run (same
     ``run_config``) resumes from the newest one. Batches are drawn per step from
     ``(seed, step)``, so a resumed run sees the batches an uninterrupted one would.
+
+    class_weights [K]: per-class weights of the segmentation loss (enet_class_weights).
 
     Returns (params, history, held-out metrics, encoder).
     """
@@ -138,9 +142,11 @@ def train(
     else:
         state = jax.jit(create)(rng_data)
 
+    weights = None if class_weights is None else jnp.asarray(class_weights)
+
     def loss_fn(params, x, s, d, v):
         _, aux = enc.apply({"params": params}, x)
-        return pano_encoder.pano_pretrain_loss(aux, s, d, v)
+        return pano_encoder.pano_pretrain_loss(aux, s, d, v, class_weights=weights)
 
     @jax.jit
     def step_fn(state, x, s, d, v):
@@ -167,7 +173,42 @@ def train(
             mngr.close()
     params = state.params
     ev = evaluate(params, erp[:n_eval], seg[:n_eval], depth[:n_eval], valid[:n_eval])
-    return params, history, {k: float(v) for k, v in ev.items()}, enc
+    ev = {k: float(v) for k, v in ev.items()}
+    ev["class_iou"] = class_iou(enc, params, erp[:n_eval], seg[:n_eval], SEG_CLASSES)
+    return params, history, ev, enc
+
+
+def enet_class_weights(seg, valid, classes: int) -> np.ndarray:
+    """ENet's class weighting, 1 / ln(1.02 + p_k) for class frequency p_k over the valid pixels
+    of seg [n, H, W]: about 1.4 for a class that fills the frame, at most ~50 for a rare one."""
+    labels = seg[valid & (seg >= 0) & (seg < classes)]
+    freq = np.bincount(labels.ravel(), minlength=classes) / max(labels.size, 1)
+    return (1.0 / np.log(1.02 + freq)).astype(np.float32)
+
+
+def class_iou(enc, params, erp, seg, names) -> dict:
+    """Intersection over union of each class present in seg [n, H, 2H] (ERP resolution), the
+    encoder's argmax upsampled to it: {class name: IoU}. Pixel accuracy alone hides the small
+    classes a policy needs (the pen and its holder cover ~0.1% of a 64x128 ERP)."""
+    apply = jax.jit(lambda x: jnp.argmax(enc.apply({"params": params}, x)[1]["seg_logits"], -1))
+    h, w = seg.shape[1:]
+    pred = np.concatenate(
+        [
+            np.stack(
+                [
+                    cv2.resize(p.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+                    for p in np.asarray(apply(jnp.asarray(erp[i : i + 64])))
+                ]  # fmt: skip
+            )
+            for i in range(0, len(erp), 64)
+        ]
+    )
+    out = {}
+    for k in np.unique(seg):
+        union = np.sum((pred == k) | (seg == k))
+        name = names[k] if k < len(names) else str(int(k))
+        out[name] = round(float(np.sum((pred == k) & (seg == k)) / union), 4)
+    return out
 
 
 def prediction_sheet(enc, params, erp, seg, depth, path: Path, n: int = 3) -> None:
@@ -218,6 +259,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-every", type=int, default=100, help="steps between checkpoints")
     p.add_argument("--overwrite", action="store_true", help="replace --out of another run")
+    p.add_argument("--class-weights", choices=("enet", "none"), default="enet",
+                   help="segmentation loss weights per class: enet (1/ln(1.02 + frequency), "
+                   "so the pen and its holder count) or none (plain pixel average)")  # fmt: skip
     args = p.parse_args(argv)
     if args.steps < 1 or args.save_every < 1:
         p.error("--steps and --save-every must be >= 1")
@@ -238,6 +282,16 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"{len(erp)} ERP frames at {size[0]}x{size[1]} loaded in {time.time() - t0:.1f}s")
+    # The loss ignores labels beyond the head's classes: a head too small for the data would
+    # never learn the classes past it (the tiny encoder once had 4, blind to tables and targets).
+    classes = pano_encoder.get_config(args.variant).seg_classes
+    if int(seg.max()) >= classes:
+        top = int(seg.max())
+        name = SEG_CLASSES[top] if top < len(SEG_CLASSES) else "?"
+        print(f"error: {', '.join(args.data)}: segmentation label {top} ({name}) is beyond "
+              f"encoder variant {args.variant!r}'s {classes} classes (seg_classes)",
+              file=sys.stderr)  # fmt: skip
+        return 2
     # What defines the run (its fingerprint): a rerun with these resumes, --steps may grow.
     run_config = {
         "variant": args.variant,
@@ -248,7 +302,14 @@ def main(argv=None) -> int:
         "max_frames": args.max_frames,
         "seed": args.seed,
         "data": [str(d) for d in args.data],
+        "class_weights": args.class_weights,
     }
+    weights = None
+    if args.class_weights == "enet":
+        weights = enet_class_weights(seg, valid, classes)
+        print("class weights: " + ", ".join(
+            f"{SEG_CLASSES[k] if k < len(SEG_CLASSES) else k} {w:.1f}"
+            for k, w in enumerate(weights) if k <= int(seg.max())))  # fmt: skip
     out = Path(args.out)
     try:
         params, history, metrics, enc = train(
@@ -265,6 +326,7 @@ def main(argv=None) -> int:
             save_every=args.save_every,
             overwrite=args.overwrite,
             run_config=run_config,
+            class_weights=weights,
         )
     except checkpoint.RunMismatchError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import sys
 import time
@@ -46,8 +47,12 @@ def load_frames(root: str, frames: tuple[int, ...]):
 
 
 def train_probe(erp, labels, *, encoder: str, grid: tuple[int, int], steps: int, batch: int,
-                lr: float, seed: int, width: int = 48):  # fmt: skip
-    """Fits the probe on erp [n, H, 2H, 3], labels [n] int; → predict(erp) -> [n] int."""
+                lr: float, seed: int, width: int = 48, encoder_params=None):  # fmt: skip
+    """Fits the probe on erp [n, H, 2H, 3], labels [n] int; → predict(erp) -> [n] int.
+
+    With encoder_params (a pretrained encoder's params tree) the encoder is that one, frozen:
+    only the adapter and the head train, on its features, as a policy with a frozen encoder
+    sees them."""
     import jax
     import optax
     from flax import linen as nn
@@ -55,14 +60,28 @@ def train_probe(erp, labels, *, encoder: str, grid: tuple[int, int], steps: int,
     from panovla_jax.models import pano_encoder
 
     classes = int(labels.max()) + 1
+    frozen = encoder_params is not None
+    config = pano_encoder.get_config(encoder)
+    if frozen:  # an encoder pretrained with another number of classes (its unused seg head)
+        classes_there = encoder_params["seg_head"]["kernel"].shape[-1]
+        config = dataclasses.replace(config, seg_classes=classes_there)
 
     class Probe(nn.Module):
         @nn.compact
-        def __call__(self, x):  # [b, H, 2H, 3] → logits [b, classes]
-            features, _ = pano_encoder.PanoEncoder(pano_encoder.get_config(encoder))(x)
+        def __call__(self, x):  # ERP [b, H, 2H, 3] (features [b, h, w, c] if frozen) → logits
+            features = x if frozen else pano_encoder.PanoEncoder(config)(x)[0]
             tokens = pano_encoder.PanoTokenAdapter(width=width, grid=grid, hidden=width)(features)
             return nn.Dense(classes)(tokens.reshape(tokens.shape[0], -1))
 
+    frozen_encoder = pano_encoder.PanoEncoder(config)
+    encode = jax.jit(lambda x: frozen_encoder.apply({"params": encoder_params}, x)[0])
+
+    def inputs(x):  # what the probe module reads: the ERPs, or the frozen encoder's features
+        if not frozen:
+            return x
+        return np.concatenate([np.asarray(encode(x[i : i + 256])) for i in range(0, len(x), 256)])
+
+    erp = inputs(erp)
     model = Probe()
     params = model.init(jax.random.PRNGKey(seed), erp[:1])
     opt = optax.adam(lr)
@@ -82,9 +101,12 @@ def train_probe(erp, labels, *, encoder: str, grid: tuple[int, int], steps: int,
         idx = rng.integers(0, len(erp), min(batch, len(erp)))
         params, opt_state, _ = step(params, opt_state, erp[idx], labels[idx])
     apply = jax.jit(lambda x: model.apply(params, x).argmax(-1))
-    return lambda x: np.concatenate(
-        [np.asarray(apply(x[i : i + 256])) for i in range(0, len(x), 256)]
-    )
+
+    def predict(x):
+        x = inputs(x)
+        return np.concatenate([np.asarray(apply(x[i : i + 256])) for i in range(0, len(x), 256)])
+
+    return predict
 
 
 def accuracy_by_setting(pred, truth, names) -> dict:
@@ -102,6 +124,8 @@ def main(argv=None) -> int:
     p.add_argument("--data", required=True, help="training dataset (with panoramas)")
     p.add_argument("--heldout", required=True, help="held-out dataset (disjoint seeds)")
     p.add_argument("--encoder", default="tiny", help="panorama encoder variant")
+    p.add_argument("--pretrained", help="a pretrained encoder (pretrain_pano --out), frozen: "
+                   "only the adapter and head train; its variant replaces --encoder")  # fmt: skip
     p.add_argument("--grid", default="4,8", help="adapter's pooled rows,cols")
     p.add_argument("--frames", default="0,2,4,6,8", help="training frames of each episode")
     p.add_argument("--steps", type=int, default=600)
@@ -138,10 +162,21 @@ def main(argv=None) -> int:
         return 2
     labels = np.array([names.index(s) for s in settings])
     held_labels = np.array([names.index(s) for s in held_settings])
+    encoder_params = None
+    if args.pretrained:
+        from panovla_jax.models import pano_encoder_checkpoint
+
+        try:
+            encoder_params, meta = pano_encoder_checkpoint.load(args.pretrained)
+        except (FileNotFoundError, OSError, ValueError) as e:
+            print(f"probe_pano: --pretrained {args.pretrained}: {e}", file=sys.stderr)
+            return 2
+        args.encoder = meta.get("variant", args.encoder)
     t0 = time.time()
     try:
         predict = train_probe(erp, labels, encoder=args.encoder, grid=grid, steps=args.steps,
-                              batch=args.batch, lr=args.lr, seed=args.seed)  # fmt: skip
+                              batch=args.batch, lr=args.lr, seed=args.seed,
+                              encoder_params=encoder_params)  # fmt: skip
     except (KeyError, ValueError) as e:
         print(f"probe_pano: {e}", file=sys.stderr)
         return 2
@@ -150,6 +185,7 @@ def main(argv=None) -> int:
         "heldout": args.heldout,
         "erp": list(erp.shape[1:3]),
         "encoder": args.encoder,
+        "pretrained": args.pretrained,
         "grid": list(grid),
         "steps": args.steps,
         "train_frames": len(erp),

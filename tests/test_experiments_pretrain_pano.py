@@ -1,5 +1,6 @@
 """Panorama-encoder pretraining on collected ERP frames, and loading it into a PanoVLA run."""
 
+import dataclasses
 import json
 
 import jax
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import collect, configs, pretrain_pano
-from panovla_jax.models import pano_encoder_checkpoint
+from panovla_jax.models import pano_encoder, pano_encoder_checkpoint
 from panovla_jax.models.panovla import PanoVLAModel
 
 
@@ -60,6 +61,10 @@ def test_pretraining_learns_and_the_encoder_loads_into_panovla(dataset, tmp_path
     first, last = meta["history"][0], meta["history"][-1]
     assert last["seg_loss"] < first["seg_loss"] and last["depth_log_l1"] < first["depth_log_l1"]
     assert (out / "predictions.png").stat().st_size > 0
+    # Each class in the held-out frames has its IoU reported, beyond the first four (a head of
+    # four classes once left tables and targets unlearned).
+    iou = meta["eval"]["class_iou"]
+    assert {"floor", "wall", "table"} <= set(iou) and all(0 <= v <= 1 for v in iou.values())
 
     # What the trainer does with `pano_encoder=DIR`: overlay it onto the model's params.
     shapes = PanoVLAModel(configs.get_config("debug").model).param_shapes()
@@ -83,6 +88,16 @@ def test_bad_inputs_are_named(tmp_path, dataset, capsys):
         == 2
     )
     assert "huge" in capsys.readouterr().err
+    # A head with fewer classes than the labels would never learn the ones past it.
+    with pytest.MonkeyPatch.context() as mp:
+        few = dataclasses.replace(pano_encoder.VARIANTS["tiny"], seg_classes=4)
+        mp.setitem(pano_encoder.VARIANTS, "tiny4", few)
+        argv = ["--data", str(dataset), "--out", str(tmp_path / "o"), "--variant", "tiny4",
+                "--pano-height", "16"]  # fmt: skip
+        assert pretrain_pano.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "segmentation label" in err and "4 classes" in err, err
+    assert not (tmp_path / "o").exists()
     with pytest.raises(FileNotFoundError, match="encoder.json"):
         pano_encoder_checkpoint.load(tmp_path)
 
@@ -108,3 +123,16 @@ def test_an_interrupted_pretraining_resumes_where_it_stopped(dataset, tmp_path, 
     # Another run's directory is refused, not overwritten.
     assert _pretrain(dataset, tmp_path / "split", 8, "--seed", "1") == 2
     assert "different run" in capsys.readouterr().err
+
+
+def test_enet_class_weights_lift_rare_classes_and_skip_invalid_pixels():
+    seg = np.zeros((1, 10, 20), np.int32)
+    seg[0, 0, :2] = 3  # 1% of the pixels
+    seg[0, 5:] = 1  # half
+    valid = np.ones_like(seg, bool)
+    valid[0, 9] = False
+    w = pretrain_pano.enet_class_weights(seg, valid, classes=5)
+    assert w.shape == (5,) and w[3] > 10 * w[1] and w[1] < 3.0
+    assert w[2] == w[4] == np.float32(1 / np.log(1.02))  # absent classes: the ceiling, ~50
+    seg[0, 9] = 3  # relabelling invalid pixels changes nothing
+    np.testing.assert_array_equal(pretrain_pano.enet_class_weights(seg, valid, classes=5), w)

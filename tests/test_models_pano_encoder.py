@@ -160,6 +160,24 @@ def test_pretrain_loss_ignores_invalid_and_weights_latitude(encoders):
         pe.pano_pretrain_loss(aux, seg[:, :, :60], depth[:, :, :60], valid[:, :, :60])
 
 
+def test_class_weights_weight_each_pixel_by_its_label(encoders):
+    params, apply = encoders[False]
+    _, aux = apply(params, _erp())
+    seg, depth, valid = _labels()
+    _, plain = pe.pano_pretrain_loss(aux, seg, depth, valid)
+    _, uniform = pe.pano_pretrain_loss(
+        aux, seg, depth, valid, class_weights=3 * jnp.ones(TINY.seg_classes)
+    )
+    np.testing.assert_allclose(uniform["seg_loss"], plain["seg_loss"], rtol=1e-5)
+    # All weight on class 1: the loss of class 1's pixels alone.
+    one_hot = jnp.zeros(TINY.seg_classes).at[1].set(1.0)
+    _, only = pe.pano_pretrain_loss(aux, seg, depth, valid, class_weights=one_hot)
+    _, alone = pe.pano_pretrain_loss(aux, seg, depth, valid & (seg == 1))
+    np.testing.assert_allclose(only["seg_loss"], alone["seg_loss"], rtol=1e-5)
+    assert abs(float(only["seg_loss"]) - float(plain["seg_loss"])) > 1e-4
+    np.testing.assert_allclose(only["seg_accuracy"], plain["seg_accuracy"])  # still per pixel
+
+
 def test_pretrain_loss_decreases_with_sgd(encoders):
     params, apply = encoders[False]
     erp = _erp()

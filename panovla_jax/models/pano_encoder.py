@@ -43,7 +43,9 @@ class PanoEncoderConfig:
     decoder_width: int = 128  # channels of each branch's intermediate features
     decoder_convs: int = 2  # 3x3 conv + norm + gelu layers in each branch after the fusion
     output_stride: int = 8  # stride of the dense outputs; one of the stages' cumulative strides
-    seg_classes: int = 16  # segmentation classes of the pretraining labels
+    # Segmentation classes of the pretraining labels: at least the simulator's 14
+    # (sim.scene.SEG_CLASSES); the loss ignores a label past them, so pretrain_pano refuses one.
+    seg_classes: int = 16
     absolute_azimuth: bool = False  # add sin/cos longitude channels (breaks roll equivariance)
     latitude_padding: str = "replicate"  # padding beyond the poles: "replicate" or "zero"
     dtype: str = "float32"  # computation dtype ("float32" or "bfloat16"); params stay float32
@@ -111,7 +113,6 @@ VARIANTS = {
         decoder_width=32,
         decoder_convs=1,
         output_stride=4,
-        seg_classes=4,
     ),
     # 4 stages would be wasted on test-sized panoramas: two stages, total stride 4.
     "tiny": PanoEncoderConfig(
@@ -123,7 +124,6 @@ VARIANTS = {
         decoder_width=8,
         decoder_convs=1,
         output_stride=2,
-        seg_classes=4,
     ),
 }
 
@@ -369,7 +369,13 @@ def _downsample_labels(seg_labels, depth, valid, factor: int, n_classes: int):
 
 
 def pano_pretrain_loss(
-    aux, seg_labels, depth, valid, seg_weight: float = 1.0, depth_weight: float = 1.0
+    aux,
+    seg_labels,
+    depth,
+    valid,
+    seg_weight: float = 1.0,
+    depth_weight: float = 1.0,
+    class_weights: jax.Array | None = None,
 ):
     """Dense pretraining loss of the encoder's two branches.
 
@@ -378,6 +384,9 @@ def pano_pretrain_loss(
     non-positive ignored), valid [b, H, W] bool, at ERP resolution, an integer multiple f of the
     outputs' resolution. Loss = seg_weight · cross entropy + depth_weight · |log depth error|,
     each averaged over valid pixels weighted by cos(latitude) of the output rows.
+    class_weights [K] (optional) also weight each pixel's cross entropy by its label's class,
+    so that small classes (a pen covers ~0.1% of an ERP) are not drowned by walls and floor;
+    seg_accuracy stays the plain pixel accuracy.
     Returns (loss scalar, metrics dict of scalars).
     """
     logits = aux["seg_logits"].astype(jnp.float32)
@@ -407,7 +416,10 @@ def pano_pretrain_loss(
     log_probs = jax.nn.log_softmax(logits, axis=-1)
     safe_seg = jnp.clip(seg, 0, n_classes - 1)
     cross_entropy = -jnp.take_along_axis(log_probs, safe_seg[..., None], axis=-1)[..., 0]
-    seg_loss = (seg_w * cross_entropy).sum() / seg_norm
+    ce_w = seg_w
+    if class_weights is not None:
+        ce_w = seg_w * jnp.asarray(class_weights, jnp.float32)[safe_seg]
+    seg_loss = (ce_w * cross_entropy).sum() / jnp.maximum(ce_w.sum(), 1e-6)
     seg_accuracy = (seg_w * (jnp.argmax(logits, axis=-1) == seg)).sum() / seg_norm
 
     log_error = jnp.log(pred_depth) - log_depth
