@@ -174,7 +174,8 @@ class RangerBase:
         self.reported_mode: int | None = None
         self.mode_changing = False
         self.motion_state: tuple[float, float, float, float] | None = None
-        self._motion_stamp: float | None = None
+        self._motion_stamp: float | None = None  # our clock at the last 0x221 (staleness)
+        self._motion_frame_time: float | None = None  # that frame's own timestamp, if it has one
         self._pose = np.zeros(3)
 
     # -- connection -----------------------------------------------------------------------
@@ -350,11 +351,20 @@ class RangerBase:
             elif msg.arbitration_id == MOTION_STATE_ID and len(data) >= 8:
                 state = decode_motion(data)
                 now = self._clock()
+                # Each frame's interval from its receive timestamp (the kernel's on SocketCAN)
+                # where it has one: frames queued while this thread waited for a CPU are then
+                # integrated over their own intervals, not squeezed into the late read's.
+                stamp = msg.timestamp or None
                 if self._motion_stamp is not None:
-                    dt = min(max(now - self._motion_stamp, 0.0), 0.1)
+                    if stamp is not None and self._motion_frame_time is not None:
+                        dt = stamp - self._motion_frame_time
+                    else:
+                        dt = now - self._motion_stamp
+                    dt = min(max(dt, 0.0), 0.1)  # a gap in the feedback is not extrapolated
                     mode = self.reported_mode if self.reported_mode is not None else self._mode_sent
                     self._integrate(motion_to_twist(mode, *state), dt)
                 self.motion_state, self._motion_stamp = state, now
+                self._motion_frame_time = stamp
 
     def _integrate(self, twist, dt: float) -> None:
         vx, vy, omega = twist
