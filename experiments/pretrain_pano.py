@@ -174,8 +174,13 @@ def train(
     params = state.params
     ev = evaluate(params, erp[:n_eval], seg[:n_eval], depth[:n_eval], valid[:n_eval])
     ev = {k: float(v) for k, v in ev.items()}
-    ev["class_iou"] = class_iou(enc, params, erp[:n_eval], seg[:n_eval], SEG_CLASSES)
+    ev["class_iou"] = class_iou(enc, params, erp[:n_eval], seg[:n_eval])
     return params, history, ev, enc
+
+
+def class_name(k: int) -> str:
+    """The simulator's name of segmentation class k (its id where it has none)."""
+    return SEG_CLASSES[k] if 0 <= k < len(SEG_CLASSES) else str(k)
 
 
 def enet_class_weights(seg, valid, classes: int) -> np.ndarray:
@@ -186,7 +191,7 @@ def enet_class_weights(seg, valid, classes: int) -> np.ndarray:
     return (1.0 / np.log(1.02 + freq)).astype(np.float32)
 
 
-def class_iou(enc, params, erp, seg, names) -> dict:
+def class_iou(enc, params, erp, seg) -> dict:
     """Intersection over union of each class present in seg [n, H, 2H] (ERP resolution), the
     encoder's argmax upsampled to it: {class name: IoU}. Pixel accuracy alone hides the small
     classes a policy needs (the pen and its holder cover ~0.1% of a 64x128 ERP)."""
@@ -206,8 +211,7 @@ def class_iou(enc, params, erp, seg, names) -> dict:
     out = {}
     for k in np.unique(seg):
         union = np.sum((pred == k) | (seg == k))
-        name = names[k] if k < len(names) else str(int(k))
-        out[name] = round(float(np.sum((pred == k) & (seg == k)) / union), 4)
+        out[class_name(int(k))] = round(float(np.sum((pred == k) & (seg == k)) / union), 4)
     return out
 
 
@@ -285,11 +289,10 @@ def main(argv=None) -> int:
     # The loss ignores labels beyond the head's classes: a head too small for the data would
     # never learn the classes past it (the tiny encoder once had 4, blind to tables and targets).
     classes = pano_encoder.get_config(args.variant).seg_classes
-    if int(seg.max()) >= classes:
-        top = int(seg.max())
-        name = SEG_CLASSES[top] if top < len(SEG_CLASSES) else "?"
-        print(f"error: {', '.join(args.data)}: segmentation label {top} ({name}) is beyond "
-              f"encoder variant {args.variant!r}'s {classes} classes (seg_classes)",
+    top = int(seg.max())
+    if top >= classes:
+        print(f"error: {', '.join(args.data)}: segmentation label {top} ({class_name(top)}) is "
+              f"beyond encoder variant {args.variant!r}'s {classes} classes (seg_classes)",
               file=sys.stderr)  # fmt: skip
         return 2
     # What defines the run (its fingerprint): a rerun with these resumes, --steps may grow.
@@ -308,8 +311,7 @@ def main(argv=None) -> int:
     if args.class_weights == "enet":
         weights = enet_class_weights(seg, valid, classes)
         print("class weights: " + ", ".join(
-            f"{SEG_CLASSES[k] if k < len(SEG_CLASSES) else k} {w:.1f}"
-            for k, w in enumerate(weights) if k <= int(seg.max())))  # fmt: skip
+            f"{class_name(k)} {w:.1f}" for k, w in enumerate(weights[: top + 1])))  # fmt: skip
     out = Path(args.out)
     try:
         params, history, metrics, enc = train(

@@ -49,3 +49,32 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys):
     assert probe_pano.main([*base, str(tmp_path / "train"), "--grid", "4"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--grid '4'" in err
+
+
+def test_a_frozen_pretrained_encoder_is_probed_as_saved(tmp_path):
+    """--pretrained: the saved encoder (here random, with an old 4-class head) stays as saved;
+    the adapter and head learn on its features."""
+    import dataclasses
+
+    import jax
+
+    from panovla_jax.models import pano_encoder, pano_encoder_checkpoint
+
+    rng = np.random.default_rng(2)
+    _dataset(tmp_path / "train", rng, 6)
+    _dataset(tmp_path / "held", rng, 3)
+    old = dataclasses.replace(pano_encoder.get_config("tiny"), seg_classes=4)
+    erp = np.zeros((1, 16, 32, 3), np.float32)
+    params = pano_encoder.PanoEncoder(old).init(jax.random.PRNGKey(0), erp)["params"]
+    pano_encoder_checkpoint.save(tmp_path / "enc", params, {"variant": "tiny"})
+    out = tmp_path / "probe.json"
+    argv = ["--data", str(tmp_path / "train"), "--heldout", str(tmp_path / "held"),
+            "--pretrained", str(tmp_path / "enc"), "--encoder", "base", "--grid", "2,4",
+            "--frames", "0,1", "--steps", "150", "--out", str(out)]  # fmt: skip
+    assert probe_pano.main(argv) == 0
+    r = json.loads(out.read_text())
+    assert r["encoder"] == "tiny" and r["pretrained"] == str(tmp_path / "enc")
+    assert r["heldout_accuracy"]["all"] >= 0.6, r  # chance is 1/3
+    saved, _ = pano_encoder_checkpoint.load(tmp_path / "enc")
+    for a, b in zip(jax.tree.leaves(saved), jax.tree.leaves(params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
