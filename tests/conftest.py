@@ -26,7 +26,8 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
-# The heaviest files first (seconds on the 2-core VM, summed over a file's tests, 2026-12-18).
+# The heaviest files first (seconds summed over a file's tests, 2-core VM with a training run
+# beside it, 2026-12-18; the order is what counts).
 # `--dist loadfile` gives each worker a whole file at a time, in collection order once xdist's
 # reorder by test count is off (the Makefile's --no-loadscope-reorder): longest first keeps the
 # two workers' last files short, instead of one worker finishing minutes after the other.
