@@ -4,6 +4,7 @@ import math
 import time
 import uuid
 
+import can
 import numpy as np
 import pytest
 
@@ -17,6 +18,7 @@ from panovla_jax.robot.ranger import (
     MODE_SPIN,
     RangerBase,
     RangerConfig,
+    encode_motion,
     motion_to_twist,
     twist_to_motion,
 )
@@ -167,3 +169,14 @@ def test_close_leaves_the_base_stopped(base_and_sim):
     assert sim.last_command()[1] == (0.0, 0.0, 0.0, 0.0)
     with pytest.raises(faults.BusLostError, match="not connected"):
         base.send_velocity(0.1, 0.0, 0.0)
+
+
+def test_frames_read_late_are_integrated_over_their_own_timestamps():
+    """A receive thread that waited for a CPU reads queued 0x221 frames in a burst: each is
+    integrated over its own timestamp's interval, not the burst's (near zero)."""
+    base = RangerBase(RangerConfig(CanConfig("unused", interface="virtual")), clock=lambda: 5.0)
+    base.reported_mode = MODE_DUAL_ACKERMANN
+    motion = encode_motion(0.5, 0.0, 0.0, 0.0)  # 0.5 m/s straight ahead
+    for k in range(26):  # 25 intervals of 20 ms, all read at the same instant
+        base._on_frame(can.Message(arbitration_id=0x221, data=motion, timestamp=100.0 + 0.02 * k))
+    np.testing.assert_allclose(base.pose(), [0.25, 0.0, 0.0], atol=1e-6)
