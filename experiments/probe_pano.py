@@ -47,12 +47,17 @@ def load_frames(root: str, frames: tuple[int, ...]):
 
 
 def train_probe(erp, labels, *, encoder: str, grid: tuple[int, int], steps: int, batch: int,
-                lr: float, seed: int, width: int = 48, encoder_params=None):  # fmt: skip
+                lr: float, seed: int, width: int = 48, encoder_params=None,
+                readout: str = "flat", directions: bool = False):  # fmt: skip
     """Fits the probe on erp [n, H, 2H, 3], labels [n] int; → predict(erp) -> [n] int.
 
     With encoder_params (a pretrained encoder's params tree) the encoder is that one, frozen:
     only the adapter and the head train, on its features, as a policy with a frozen encoder
-    sees them."""
+    sees them. readout "flat": the head reads the flattened tokens, so it knows each token's
+    cell; "mean": it reads their mean, which, like an attention average, knows a token's
+    direction only if the token carries it (``directions``: PanoTokenAdapter.directions)."""
+    if readout not in ("flat", "mean"):
+        raise ValueError(f"readout must be 'flat' or 'mean', got {readout!r}")
     import jax
     import optax
     from flax import linen as nn
@@ -70,8 +75,11 @@ def train_probe(erp, labels, *, encoder: str, grid: tuple[int, int], steps: int,
         @nn.compact
         def __call__(self, x):  # ERP [b, H, 2H, 3] (features [b, h, w, c] if frozen) → logits
             features = x if frozen else pano_encoder.PanoEncoder(config)(x)[0]
-            tokens = pano_encoder.PanoTokenAdapter(width=width, grid=grid, hidden=width)(features)
-            return nn.Dense(classes)(tokens.reshape(tokens.shape[0], -1))
+            tokens = pano_encoder.PanoTokenAdapter(
+                width=width, grid=grid, hidden=width, directions=directions
+            )(features)  # [b, N_p, width]
+            pooled = tokens.mean(1) if readout == "mean" else tokens.reshape(len(tokens), -1)
+            return nn.Dense(classes)(pooled)
 
     frozen_encoder = pano_encoder.PanoEncoder(config)
     encode = jax.jit(lambda x: frozen_encoder.apply({"params": encoder_params}, x)[0])
@@ -132,6 +140,17 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--readout",
+        choices=("flat", "mean"),
+        default="flat",
+        help="head on the flattened tokens (knows each cell) or on their mean",
+    )
+    p.add_argument(
+        "--directions",
+        action="store_true",
+        help="tokens carry their cell's viewing direction (the policy's default)",
+    )
     p.add_argument("--out", help="write the result as JSON here")
     args = p.parse_args(argv)
     try:
@@ -176,7 +195,8 @@ def main(argv=None) -> int:
     try:
         predict = train_probe(erp, labels, encoder=args.encoder, grid=grid, steps=args.steps,
                               batch=args.batch, lr=args.lr, seed=args.seed,
-                              encoder_params=encoder_params)  # fmt: skip
+                              encoder_params=encoder_params, readout=args.readout,
+                              directions=args.directions)  # fmt: skip
     except (KeyError, ValueError) as e:
         print(f"probe_pano: {e}", file=sys.stderr)
         return 2
@@ -187,6 +207,8 @@ def main(argv=None) -> int:
         "encoder": args.encoder,
         "pretrained": args.pretrained,
         "grid": list(grid),
+        "readout": args.readout,
+        "directions": args.directions,
         "steps": args.steps,
         "train_frames": len(erp),
         "heldout_episodes": len(held_erp),
@@ -196,7 +218,8 @@ def main(argv=None) -> int:
         "seconds": round(time.time() - t0, 1),
     }
     tr, ho = result["train_accuracy"], result["heldout_accuracy"]
-    print(f"ERP {erp.shape[1]}x{erp.shape[2]}, grid {grid[0]}x{grid[1]}, {args.steps} steps "
+    print(f"ERP {erp.shape[1]}x{erp.shape[2]}, grid {grid[0]}x{grid[1]}, {args.readout} readout"
+          f"{' with directions' if args.directions else ''}, {args.steps} steps "
           f"({result['seconds']} s): train {tr['all']:.0%}, held-out frame 0 {ho['all']:.0%} "
           f"(chance {result['chance']:.0%}; "
           + ", ".join(f"{k} {v:.0%}" for k, v in ho.items() if k != "all") + ")")  # fmt: skip

@@ -508,6 +508,8 @@ def model_config_from_meta(meta: Mapping, *, where: str = "checkpoint") -> Model
     unknown = sorted(set(raw) - names)
     if unknown:
         raise ValueError(f"{where}: unknown model config field(s) {', '.join(unknown)}")
+    # Checkpoints from before the field existed were trained without direction channels.
+    raw.setdefault("pano_token_directions", False)
     for key, value in raw.items():
         if typing.get_origin(hints[key]) is tuple and isinstance(value, list):
             raw[key] = tuple(value)

@@ -282,3 +282,16 @@ def test_a_dual_fisheye_pano_is_reprojected_to_the_models_erp(policy):
     ):
         with pytest.raises(ObservationError, match=message):
             policy.infer({**obs, "pano": bad})
+
+
+def test_checkpoints_from_before_direction_tokens_load_as_they_were_trained():
+    # A run saved before ModelConfig.pano_token_directions existed has an adapter without the
+    # three direction channels; its config must rebuild that adapter, not today's default.
+    from panovla_jax.policy import model_config_from_meta
+
+    model = dataclasses.asdict(support.MODEL)
+    assert model.pop("pano_token_directions") is True
+    old = model_config_from_meta({"config": {"model": model}})
+    assert old.pano_token_directions is False
+    new = model_config_from_meta({"config": {"model": dataclasses.asdict(support.MODEL)}})
+    assert new == support.MODEL

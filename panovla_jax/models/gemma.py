@@ -84,6 +84,12 @@ VARIANTS: dict[str, GemmaConfig] = {
     "tiny_pano": GemmaConfig(48, 2, 96, 2, 1, 16),
     # A wider action expert in the tiny geometry: the CPU recipe's (experiments/RESULTS.md).
     "mini_action": GemmaConfig(128, 2, 512, 2, 1, 16),
+    # The tiny geometry with a key/value channel 4x as wide: two key/value heads of width 32
+    # per layer instead of one of 16. It is the only path from the prefix and the panorama
+    # expert to the action expert (experiments/RESULTS.md).
+    "tiny_vlm_kv2x32": GemmaConfig(64, 2, 128, 4, 2, 32),
+    "mini_action_kv2x32": GemmaConfig(128, 2, 512, 4, 2, 32),
+    "tiny_pano_kv2x32": GemmaConfig(48, 2, 96, 4, 2, 32),
     # The expert-size ablation at the CPU tier: pano_50m..pano_300m's pattern (widths 1:2:4:4,
     # MLP 1:1:1:2) around tiny_pano as the 100M point; 9, 18, 37, 65 K parameters a layer.
     "tiny_pano_50m": GemmaConfig(24, 2, 96, 2, 1, 16),

@@ -327,12 +327,20 @@ class PanoTokenAdapter(nn.Module):
 
     Adaptive average pooling to ``grid`` gives a token count independent of the panorama
     resolution; a two-layer gelu MLP maps each cell into the panorama expert's width.
+
+    With ``directions`` each cell's mean viewing direction in the rig frame (3 channels, the
+    ERP's unit rays pooled like the features) joins its features before the MLP. Without it a
+    token does not say where it looks: a roll-equivariant encoder's features carry no absolute
+    azimuth, the MLP is per token, and the experts' RoPE gives only the tokens' 1-D order, so a
+    scene and its mirror image (the target on the left or on the right table) reach the
+    experts as nearly the same set of tokens (experiments/RESULTS.md).
     """
 
     width: int  # hidden size of the panorama expert
     grid: tuple[int, int] = (8, 16)  # pooled (rows, columns); Np = rows · columns tokens
     hidden: int | None = None  # MLP hidden width; None means ``width``
     dtype: str = "float32"  # computation dtype
+    directions: bool = False  # append each cell's pooled viewing direction to its features
 
     @nn.compact
     def __call__(self, features):
@@ -341,7 +349,12 @@ class PanoTokenAdapter(nn.Module):
                 f"PanoTokenAdapter: expected features [b, h, w, c]; got {features.shape}"
             )
         dtype = _DTYPES[self.dtype]
-        pooled = adaptive_avg_pool(features, self.grid)  # [b, gh, gw, c]
+        if self.directions:
+            b, h, w, _ = features.shape
+            rays = spherical.erp_rays(h, w, xp=jnp).astype(features.dtype)  # [h, w, 3]
+            rays = jnp.broadcast_to(rays[None], (b, h, w, 3))
+            features = jnp.concatenate([features, rays], axis=-1)  # [b, h, w, c + 3]
+        pooled = adaptive_avg_pool(features, self.grid)  # [b, gh, gw, c (+ 3)]
         tokens = pooled.reshape(pooled.shape[0], -1, pooled.shape[-1]).astype(dtype)
         tokens = nn.Dense(self.hidden or self.width, dtype=dtype, name="mlp_in")(tokens)
         tokens = nn.gelu(tokens)

@@ -72,6 +72,9 @@ class ModelConfig:
     pano_size: tuple[int, int] = (256, 512)  # ERP input (rows, cols = 2 * rows)
     pano_token_grid: tuple[int, int] = (8, 16)  # adapter's pooled grid: N_p = rows * cols
     adapter_hidden: int = 1024  # hidden width of the token adapter MLP
+    # Each panorama token carries its cell's viewing direction (PanoTokenAdapter.directions):
+    # without it the panorama expert cannot tell a target on the left from one on the right.
+    pano_token_directions: bool = True
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     remat: bool = True  # rematerialise scanned layers in the backward pass
     remat_policy: str = "nothing_saveable"  # jax.checkpoint_policies name for the scanned layers
@@ -240,7 +243,10 @@ class PanoVLA(nn.Module):
             )
         if cfg.uses_pano_expert:
             self.pano_adapter = pano_encoder.PanoTokenAdapter(
-                grid=cfg.pano_token_grid, width=experts[2].width, hidden=cfg.adapter_hidden
+                grid=cfg.pano_token_grid,
+                width=experts[2].width,
+                hidden=cfg.adapter_hidden,
+                directions=cfg.pano_token_directions,
             )
 
     # ----------------------------------------------------------------- blocks
