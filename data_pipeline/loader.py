@@ -69,13 +69,21 @@ class FrameSource:
         image_size: tuple[int, int] | None = None,  # model sizes, to decode JPEGs no larger
         pano_size: tuple[int, int] | None = None,  # than needed (None: full size)
         privileged: bool = False,  # add "privileged" from the PRIVILEGED_EXTRA extra
+        pano_target: bool = False,  # add "pano_target" from the same extra
     ):
         self._dataset = Dataset(root)
         self._privileged = privileged
-        if privileged and PRIVILEGED_EXTRA not in self._dataset.features.get("extras", {}):
+        self._pano_target = pano_target
+        has_extra = PRIVILEGED_EXTRA in self._dataset.features.get("extras", {})
+        if privileged and not has_extra:
             raise ValueError(
                 f"{root}: no {PRIVILEGED_EXTRA!r} extra in this dataset (collect it again with "
                 "experiments.collect) but data.privileged_state is set"
+            )
+        if pano_target and not has_extra:
+            raise ValueError(
+                f"{root}: no {PRIVILEGED_EXTRA!r} extra in this dataset (collect it again with "
+                "experiments.collect) but model.pano_aux_dim is set"
             )
         self._horizon = action_horizon
         self._episodes = self._dataset.episodes
@@ -110,6 +118,8 @@ class FrameSource:
         }
         if self._privileged:
             out["privileged"] = fr["extras"][PRIVILEGED_EXTRA]
+        if self._pano_target:
+            out["pano_target"] = fr["extras"][PRIVILEGED_EXTRA]
         return out
 
     def __repr__(self) -> str:  # grain prints sources in its debug output
@@ -245,6 +255,7 @@ def make_loader(
     privileged: bool = False,
     early_frames: int = 0,
     early_repeat: int = 1,
+    pano_target: bool = False,
 ) -> Loader:
     """Batches of one JAX process's shard of a dataset (see the module docstring).
 
@@ -256,7 +267,8 @@ def make_loader(
     bookkeeping (evaluation, debugging); the model ignores it. privileged feeds each frame's
     PRIVILEGED_EXTRA into the state's padding (the learning diagnostic; simulated data only).
     early_frames/early_repeat: each episode's first early_frames frames appear early_repeat
-    times per epoch (`RepeatEarlyFrames`; 0 / 1: every frame once).
+    times per epoch (`RepeatEarlyFrames`; 0 / 1: every frame once). pano_target adds
+    batch["pano_target"] = the same extra [B, p] (ModelConfig.pano_aux_dim's target).
     """
     root = Path(dataset_root)
     if batch_size < 1:
@@ -284,7 +296,12 @@ def make_loader(
         augment=AugmentConfig() if augment else None,
     )
     source = FrameSource(
-        root, action_horizon, transform.image_size, transform.pano_size, privileged=privileged
+        root,
+        action_horizon,
+        transform.image_size,
+        transform.pano_size,
+        privileged=privileged,
+        pano_target=pano_target,
     )
     if early_frames > 0 and early_repeat > 1:
         source = RepeatEarlyFrames(source, early_frames, early_repeat)
@@ -376,6 +393,19 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
     method = getattr(model, "method", None)
     if method is not None:
         require_panorama(Dataset(root), method)
+    aux_dim = getattr(model, "pano_aux_dim", 0)
+    if aux_dim:
+        extra = Dataset(root).features.get("extras", {}).get(PRIVILEGED_EXTRA)
+        if extra is None:
+            raise DatasetError(
+                f"{root}: model.pano_aux_dim={aux_dim} needs the {PRIVILEGED_EXTRA!r} extra, "
+                "which this dataset lacks (simulated data from experiments.collect has it)"
+            )
+        if int(np.prod(extra["shape"])) != aux_dim:
+            raise DatasetError(
+                f"{root}: the {PRIVILEGED_EXTRA!r} extra has {int(np.prod(extra['shape']))} "
+                f"values per frame, model.pano_aux_dim is {aux_dim}"
+            )
     stats_path = Path(data.norm_stats) if data.norm_stats else root / NORM_STATS_NAME
     try:
         norm_stats = load_norm_stats(stats_path)
@@ -409,5 +439,6 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         privileged=data.privileged_state,
         early_frames=getattr(data, "early_frames", 0),
         early_repeat=getattr(data, "early_repeat", 1),
+        pano_target=getattr(model, "pano_aux_dim", 0) > 0,
     )
     return loader, norm_stats

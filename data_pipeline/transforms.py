@@ -285,7 +285,8 @@ class InputTransform:
     "state" [d] float32, "instruction" str, and for training
     "actions" [h, d] absolute float32 with "action_mask" [h] bool. An optional "privileged"
     [p] float32 (metres, sim only) fills the state's padding dims d .. d+p-1 as it is: only a
-    model with ``state_token`` reads them (the prompt carries the d real dims).
+    model with ``state_token`` reads them (the prompt carries the d real dims). An optional
+    "pano_target" [p] float32 passes through as the sample's "pano_target".
     """
 
     norm_stats: dict[str, NormStats]  # "state" and "actions" (actions: of the relative form)
@@ -364,6 +365,8 @@ class InputTransform:
                 quantile_normalize(rel, self.norm_stats["actions"]), self.model_action_dim
             )
             out["action_mask"] = np.asarray(raw["action_mask"], bool)
+        if raw.get("pano_target") is not None:  # ModelConfig.pano_aux_dim's target, metres
+            out["pano_target"] = np.asarray(raw["pano_target"], np.float32).reshape(-1)
         return out
 
 

@@ -320,3 +320,64 @@ def test_early_frames_repeat_within_each_epoch(dataset):
     assert min(early) < len(order) // 4 and max(early) > 3 * len(order) // 4
     with pytest.raises(ValueError, match="early frames need"):
         RepeatEarlyFrames(FrameSource(dataset, 8), frames=2, repeat=1)
+
+
+def test_the_auxiliary_target_is_each_frames_object_positions_and_its_size_is_checked(
+    dataset, tmp_path
+):
+    import dataclasses
+
+    from data_pipeline.loader import loader_for_training
+    from data_pipeline.stats import main as stats_main
+    from data_pipeline.transforms import PRIVILEGED_EXTRA
+
+    rng = np.random.default_rng(5)
+    root = tmp_path / "with_positions"
+    positions = {}
+    with DatasetWriter(root, shard_size=25) as w:
+        for e, n in enumerate((12, 9)):
+            ep = synthetic_episode(rng, num_frames=n)
+            ep.extras[PRIVILEGED_EXTRA] = rng.normal(size=(n, 6)).astype(np.float32)
+            positions[e] = ep.extras[PRIVILEGED_EXTRA]
+            w.add_episode(ep)
+    assert stats_main([str(root), "--action-horizon", "8"]) == 0
+    loader = make_loader(
+        root, batch_size=4, seed=1, num_epochs=1, include_ids=True, pano_target=True, **COMMON
+    )
+    for b in loader:
+        assert b["pano_target"].shape == (4, 6) and b["pano_target"].dtype == np.float32
+        for i, (e, f) in enumerate(zip(b["ids"]["episode_index"], b["ids"]["frame_index"])):
+            np.testing.assert_array_equal(b["pano_target"][i], positions[int(e)][int(f)])
+        assert "pano_target" not in b["observation"]  # the model never sees it as input
+    loader.close()
+
+    @dataclasses.dataclass(frozen=True)
+    class Data:
+        dataset: str
+        tokenizer: str = ""
+        norm_stats: str = ""
+        num_workers: int = 0
+        augment: bool = False
+        privileged_state: bool = False
+
+    @dataclasses.dataclass(frozen=True)
+    class Model:
+        pano_aux_dim: int
+        image_size: tuple = IMG
+        pano_size: tuple = PANO
+        action_horizon: int = 8
+        action_dim: int = 32
+        max_token_len: int = 48
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        data: Data
+        model: Model
+        seed: int = 0
+
+    with pytest.raises(
+        DatasetError, match=r"extra has 6 values per frame, model.pano_aux_dim is 5"
+    ):
+        loader_for_training(Cfg(Data(str(root)), Model(5)), 2)
+    with pytest.raises(DatasetError, match=r"pano_aux_dim=6 needs the 'privileged_state' extra"):
+        loader_for_training(Cfg(Data(str(dataset)), Model(6)), 2)

@@ -127,23 +127,34 @@ def test_token_count_independent_of_resolution(encoders):
         assert bool(jnp.all(jnp.isfinite(tokens)))
 
 
-@pytest.mark.parametrize("directions", [False, True])
-def test_adapter_tokens_say_where_they_look_only_with_directions(directions):
-    # A scene and the same scene turned half way round (the target on the other side): without
-    # direction channels the adapter gives the same set of tokens in another order, which the
-    # experts' attention cannot tell apart; with them the token sets differ.
+@pytest.mark.parametrize(
+    "directions, position_embedding", [(False, False), (True, False), (False, True)]
+)
+def test_adapter_tokens_say_where_they_look_only_with_directions_or_positions(
+    directions, position_embedding
+):
+    # A scene and the same scene turned half way round (the target on the other side): with
+    # neither option the adapter gives the same set of tokens in another order, which the
+    # experts' attention cannot tell apart; with either the token sets differ.
     rng = np.random.default_rng(0)
     features = jnp.asarray(rng.normal(size=(1, 8, 16, 5)).astype(np.float32))
     turned = jnp.roll(features, 8, axis=2)  # 180 degrees of longitude
-    adapter = pe.PanoTokenAdapter(width=6, grid=(2, 4), hidden=8, directions=directions)
+    adapter = pe.PanoTokenAdapter(
+        width=6,
+        grid=(2, 4),
+        hidden=8,
+        directions=directions,
+        position_embedding=position_embedding,
+    )
     variables = adapter.init(_key(0), features)
     a = np.asarray(adapter.apply(variables, features))[0]  # [8, 6]
     b = np.asarray(adapter.apply(variables, turned))[0]
+    located = directions or position_embedding
     same_set = np.allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-5)
-    assert same_set != directions
+    assert same_set != located
     # the turned scene's tokens are the original's with the grid's columns rolled by half
     rolled = np.roll(a.reshape(2, 4, 6), 2, axis=1).reshape(8, 6)
-    assert np.allclose(rolled, b, atol=1e-5) != directions
+    assert np.allclose(rolled, b, atol=1e-5) != located
 
 
 def _labels(batch=2):

@@ -111,6 +111,33 @@ def test_loss_is_the_reference_flow_matching_mse_over_real_dims_and_valid_steps(
     assert not np.isclose(full, loss)
 
 
+def test_the_auxiliary_panorama_loss_adds_its_weighted_error_and_needs_its_target():
+    aux = dataclasses.replace(TINY, pano_aux_dim=6, pano_aux_weight=0.5)
+    model = PanoVLAModel(aux)
+    params = model.init(jax.random.key(0), batch_size=2)
+    assert params["pano_aux_head"]["kernel"].shape == (48, 6)  # tiny_pano's width
+    obs, actions = TINY.fake_observation(2), TINY.fake_actions(2)
+    target = jnp.arange(12.0).reshape(2, 6) / 4
+    rng = jax.random.key(5)
+    total = float(model.compute_loss(params, rng, obs, actions, pano_target=target))
+    unweighted = PanoVLAModel(dataclasses.replace(aux, pano_aux_weight=0.0))
+    flow = float(unweighted.compute_loss(params, rng, obs, actions, pano_target=target))
+    _, pred = model.module.apply(
+        {"params": params}, obs, actions, jnp.full((2,), 0.5), return_pano_aux=True
+    )
+    error = float(jnp.mean((pred - target) ** 2))
+    np.testing.assert_allclose(total, flow + 0.5 * error, rtol=1e-5)
+    # without the head's parameters the flow loss is the plain model's
+    plain = {k: v for k, v in params.items() if k != "pano_aux_head"}
+    np.testing.assert_allclose(
+        flow, float(PanoVLAModel(TINY).compute_loss(plain, rng, obs, actions)), rtol=1e-6
+    )
+    with pytest.raises(ValueError, match=r"needs pano_target \[2, 6\], got None"):
+        model.compute_loss(params, rng, obs, actions)
+    with pytest.raises(ValueError, match="pi05 has none"):
+        dataclasses.replace(TINY, method="pi05", pano_aux_dim=6)
+
+
 def test_flow_matching_overfits_a_fixed_batch():
     import optax
 

@@ -341,6 +341,9 @@ class PanoTokenAdapter(nn.Module):
     hidden: int | None = None  # MLP hidden width; None means ``width``
     dtype: str = "float32"  # computation dtype
     directions: bool = False  # append each cell's pooled viewing direction to its features
+    # a learned embedding per grid cell added to its token (as ViTs add theirs), so that an
+    # attention key can say which cell it comes from at full rank
+    position_embedding: bool = False
 
     @nn.compact
     def __call__(self, features):
@@ -358,7 +361,12 @@ class PanoTokenAdapter(nn.Module):
         tokens = pooled.reshape(pooled.shape[0], -1, pooled.shape[-1]).astype(dtype)
         tokens = nn.Dense(self.hidden or self.width, dtype=dtype, name="mlp_in")(tokens)
         tokens = nn.gelu(tokens)
-        return nn.Dense(self.width, dtype=dtype, name="mlp_out")(tokens)
+        tokens = nn.Dense(self.width, dtype=dtype, name="mlp_out")(tokens)
+        if self.position_embedding:
+            init = nn.initializers.normal(1.0 / math.sqrt(self.width))
+            table = self.param("pos_embedding", init, (tokens.shape[1], self.width))
+            tokens = tokens + table.astype(dtype)[None]
+        return tokens
 
 
 def _downsample_labels(seg_labels, depth, valid, factor: int, n_classes: int):

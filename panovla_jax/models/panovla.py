@@ -75,6 +75,16 @@ class ModelConfig:
     # Each panorama token carries its cell's viewing direction (PanoTokenAdapter.directions):
     # without it the panorama expert cannot tell a target on the left from one on the right.
     pano_token_directions: bool = True
+    # A learned embedding per panorama token (PanoTokenAdapter.position_embedding).
+    pano_token_posemb: bool = False
+    # An auxiliary loss beside flow matching (a departure from the paper, off in its models):
+    # a linear head on the panorama expert's mean output token regresses the tracked objects'
+    # positions in the robot frame (the sim's privileged state, pano_aux_dim values, metres),
+    # weighted by pano_aux_weight. Flow matching alone let the CPU-size policy ignore which
+    # side the target is on; this asks the panorama expert to put it in every token, where
+    # the action expert's attention average can read it (experiments/RESULTS.md).
+    pano_aux_dim: int = 0
+    pano_aux_weight: float = 0.0
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     remat: bool = True  # rematerialise scanned layers in the backward pass
     remat_policy: str = "nothing_saveable"  # jax.checkpoint_policies name for the scanned layers
@@ -111,6 +121,13 @@ class ModelConfig:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
         if self.pano_size[1] != 2 * self.pano_size[0]:
             raise ValueError(f"pano_size must be (H, 2H), got {self.pano_size}")
+        if self.pano_aux_dim < 0 or self.pano_aux_weight < 0:
+            raise ValueError(
+                f"pano_aux_dim {self.pano_aux_dim} and pano_aux_weight {self.pano_aux_weight} "
+                "must be >= 0"
+            )
+        if self.pano_aux_dim and not self.uses_pano_expert:
+            raise ValueError(f"pano_aux_dim needs a panorama expert; {self.method} has none")
         if not 0 < self.real_action_dim <= self.action_dim:
             raise ValueError(
                 f"real_action_dim {self.real_action_dim} must be in 1..action_dim "
@@ -247,7 +264,10 @@ class PanoVLA(nn.Module):
                 width=experts[2].width,
                 hidden=cfg.adapter_hidden,
                 directions=cfg.pano_token_directions,
+                position_embedding=cfg.pano_token_posemb,
             )
+        if cfg.pano_aux_dim:
+            self.pano_aux_head = nn.Dense(cfg.pano_aux_dim)
 
     # ----------------------------------------------------------------- blocks
     def _siglip(self, images: jax.Array) -> jax.Array:
@@ -351,8 +371,16 @@ class PanoVLA(nn.Module):
         return self.action_out_proj(suffix_out.astype(jnp.float32))
 
     # ---------------------------------------------------------- full forward
-    def __call__(self, obs: Observation, noisy_actions: jax.Array, time: jax.Array) -> jax.Array:
-        """One pass over every block (training): predicted velocity [b, H, A]."""
+    def __call__(
+        self,
+        obs: Observation,
+        noisy_actions: jax.Array,
+        time: jax.Array,
+        return_pano_aux: bool = False,
+    ):
+        """One pass over every block (training): predicted velocity [b, H, A]; with
+        ``return_pano_aux`` (a model with ``pano_aux_dim``) also the auxiliary head's
+        prediction [b, pano_aux_dim] from the panorama expert's mean output token."""
         dtype = jnp.dtype(self.config.dtype)
         prefix, prefix_mask, prefix_ar = self.embed_prefix(obs)
         suffix, suffix_mask, suffix_ar, cond = self.embed_suffix(noisy_actions, time, obs.state)
@@ -380,7 +408,11 @@ class PanoVLA(nn.Module):
             embedded.append(blocks[1][0].astype(dtype))
             conds.append(None)
         outputs, _ = self.llm(embedded, positions, mask, conds)
-        return self.project_actions(outputs[1])
+        velocity = self.project_actions(outputs[1])
+        if not return_pano_aux:
+            return velocity
+        pano_mean = outputs[2].astype(jnp.float32).mean(axis=1)  # [b, d_pano]
+        return velocity, self.pano_aux_head(pano_mean)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -404,7 +436,8 @@ class PanoVLAModel:
         obs = self.config.fake_observation(batch_size)
         actions = self.config.fake_actions(batch_size)
         time = jnp.full((batch_size,), 0.5)
-        return self.module.init(rng, obs, actions, time)["params"]
+        aux = bool(self.config.pano_aux_dim)  # the head's parameters exist only if it runs
+        return self.module.init(rng, obs, actions, time, return_pano_aux=aux)["params"]
 
     def param_shapes(self) -> dict:
         """Parameter shapes without allocating (jax.ShapeDtypeStruct leaves)."""
@@ -417,11 +450,14 @@ class PanoVLAModel:
         observation: Observation,
         actions: jax.Array,
         action_mask: jax.Array | None = None,
+        pano_target: jax.Array | None = None,
     ) -> jax.Array:
         """Conditional flow-matching loss (scalar), padded dims and steps masked out.
 
         actions: [b, H, A] normalised, zero-padded; action_mask: [b, H] chunk validity.
         t ~ Beta(1.5, 1)·0.999 + 0.001, x_t = t·noise + (1 − t)·actions, u = noise − actions.
+        pano_target [b, pano_aux_dim]: with ``pano_aux_dim`` the loss adds pano_aux_weight
+        times the auxiliary head's mean squared error (see ModelConfig.pano_aux_dim).
         """
         cfg = self.config
         noise_rng, time_rng = jax.random.split(rng)
@@ -431,12 +467,24 @@ class PanoVLAModel:
         t = time[:, None, None]
         x_t = t * noise + (1.0 - t) * actions
         u_t = noise - actions
-        v_t = self.module.apply({"params": params}, observation, x_t, time)
+        if cfg.pano_aux_dim:
+            if pano_target is None or pano_target.shape != (b, cfg.pano_aux_dim):
+                got = None if pano_target is None else tuple(pano_target.shape)
+                raise ValueError(f"pano_aux_dim {cfg.pano_aux_dim} needs pano_target [{b}, "
+                                 f"{cfg.pano_aux_dim}], got {got}")  # fmt: skip
+            v_t, aux = self.module.apply(
+                {"params": params}, observation, x_t, time, return_pano_aux=True
+            )
+            aux_loss = jnp.mean(jnp.square(aux - pano_target.astype(jnp.float32)))
+        else:
+            v_t = self.module.apply({"params": params}, observation, x_t, time)
+            aux_loss = 0.0
         dim_mask = jnp.arange(cfg.action_dim) < cfg.real_action_dim  # [A]
         step_mask = jnp.ones(actions.shape[:2], bool) if action_mask is None else action_mask
         mask = (step_mask[:, :, None] & dim_mask[None, None, :]).astype(jnp.float32)
         sq = jnp.square(v_t - u_t) * mask
-        return jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0)
+        flow_loss = jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0)
+        return flow_loss + cfg.pano_aux_weight * aux_loss
 
     def encode_context(self, params: dict, observation: Observation):
         """Prefix (and panorama block) into the KV cache: (kv_cache, context_mask [b, s])."""

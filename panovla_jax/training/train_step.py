@@ -25,7 +25,14 @@ def train_step(
 
     def loss_fn(trainable):
         params = freeze.merge(trainable, state.frozen)
-        return model.compute_loss(params, rng, obs, batch["actions"], batch.get("action_mask"))
+        return model.compute_loss(
+            params,
+            rng,
+            obs,
+            batch["actions"],
+            batch.get("action_mask"),
+            pano_target=batch.get("pano_target"),
+        )
 
     loss, grads = jax.value_and_grad(loss_fn)(state.trainable)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
