@@ -28,6 +28,8 @@ import numpy as np
 from data_pipeline.manifest import DatasetError
 from data_pipeline.reader import Dataset
 
+READOUTS = ("flat", "mean", "attention")
+
 
 def load_frames(root: str, frames: tuple[int, ...]):
     """ERPs [n, H, 2H, 3] float32 in [-1, 1], setting names [n], from the given frame indices of
@@ -48,17 +50,22 @@ def load_frames(root: str, frames: tuple[int, ...]):
 
 def train_probe(erp, labels, *, encoder: str, grid: tuple[int, int], steps: int, batch: int,
                 lr: float, seed: int, width: int = 48, encoder_params=None,
-                readout: str = "flat", directions: bool = False):  # fmt: skip
+                readout: str = "flat", directions: bool = False,
+                pooling: str = "mean"):  # fmt: skip
     """Fits the probe on erp [n, H, 2H, 3], labels [n] int; → predict(erp) -> [n] int.
 
     With encoder_params (a pretrained encoder's params tree) the encoder is that one, frozen:
     only the adapter and the head train, on its features, as a policy with a frozen encoder
     sees them. readout "flat": the head reads the flattened tokens, so it knows each token's
-    cell; "mean": it reads their mean, which, like an attention average, knows a token's
-    direction only if the token carries it (``directions``: PanoTokenAdapter.directions)."""
-    if readout not in ("flat", "mean"):
-        raise ValueError(f"readout must be 'flat' or 'mean', got {readout!r}")
+    cell; "mean": it reads their mean, which knows a token's direction only if the token
+    carries it (``directions``: PanoTokenAdapter.directions); "attention": one learned query
+    attends over them through one 16-wide key/value head, as the action expert reads the
+    panorama expert at the CPU size.
+    pooling: PanoTokenAdapter.pooling."""
+    if readout not in READOUTS:
+        raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
     import jax
+    import jax.numpy as jnp
     import optax
     from flax import linen as nn
 
@@ -76,9 +83,17 @@ def train_probe(erp, labels, *, encoder: str, grid: tuple[int, int], steps: int,
         def __call__(self, x):  # ERP [b, H, 2H, 3] (features [b, h, w, c] if frozen) → logits
             features = x if frozen else pano_encoder.PanoEncoder(config)(x)[0]
             tokens = pano_encoder.PanoTokenAdapter(
-                width=width, grid=grid, hidden=width, directions=directions
+                width=width, grid=grid, hidden=width, directions=directions, pooling=pooling
             )(features)  # [b, N_p, width]
-            pooled = tokens.mean(1) if readout == "mean" else tokens.reshape(len(tokens), -1)
+            if readout == "attention":
+                query = self.param("query", nn.initializers.normal(1.0), (16,))
+                keys, values = nn.Dense(16)(tokens), nn.Dense(16)(tokens)  # [b, N_p, 16]
+                weights = nn.softmax(keys @ query / 4.0, axis=-1)  # [b, N_p]
+                pooled = jnp.einsum("bn,bnk->bk", weights, values)
+            elif readout == "mean":
+                pooled = tokens.mean(1)
+            else:
+                pooled = tokens.reshape(len(tokens), -1)
             return nn.Dense(classes)(pooled)
 
     frozen_encoder = pano_encoder.PanoEncoder(config)
@@ -142,14 +157,20 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--readout",
-        choices=("flat", "mean"),
+        choices=READOUTS,
         default="flat",
-        help="head on the flattened tokens (knows each cell) or on their mean",
+        help="head on the flattened tokens (knows each cell), their mean, or one attention query",
     )
     p.add_argument(
         "--directions",
         action="store_true",
         help="tokens carry their cell's viewing direction (the policy's default)",
+    )
+    p.add_argument(
+        "--pooling",
+        choices=("mean", "mean_max"),
+        default="mean",
+        help="how the adapter pools each cell (PanoTokenAdapter.pooling)",
     )
     p.add_argument("--out", help="write the result as JSON here")
     args = p.parse_args(argv)
@@ -196,7 +217,7 @@ def main(argv=None) -> int:
         predict = train_probe(erp, labels, encoder=args.encoder, grid=grid, steps=args.steps,
                               batch=args.batch, lr=args.lr, seed=args.seed,
                               encoder_params=encoder_params, readout=args.readout,
-                              directions=args.directions)  # fmt: skip
+                              directions=args.directions, pooling=args.pooling)  # fmt: skip
     except (KeyError, ValueError) as e:
         print(f"probe_pano: {e}", file=sys.stderr)
         return 2
@@ -209,6 +230,7 @@ def main(argv=None) -> int:
         "grid": list(grid),
         "readout": args.readout,
         "directions": args.directions,
+        "pooling": args.pooling,
         "steps": args.steps,
         "train_frames": len(erp),
         "heldout_episodes": len(held_erp),
@@ -219,7 +241,8 @@ def main(argv=None) -> int:
     }
     tr, ho = result["train_accuracy"], result["heldout_accuracy"]
     print(f"ERP {erp.shape[1]}x{erp.shape[2]}, grid {grid[0]}x{grid[1]}, {args.readout} readout"
-          f"{' with directions' if args.directions else ''}, {args.steps} steps "
+          f"{' with directions' if args.directions else ''}, {args.pooling} pooling, "
+          f"{args.steps} steps "
           f"({result['seconds']} s): train {tr['all']:.0%}, held-out frame 0 {ho['all']:.0%} "
           f"(chance {result['chance']:.0%}; "
           + ", ".join(f"{k} {v:.0%}" for k, v in ho.items() if k != "all") + ")")  # fmt: skip

@@ -78,3 +78,24 @@ def test_a_frozen_pretrained_encoder_is_probed_as_saved(tmp_path):
     saved, _ = pano_encoder_checkpoint.load(tmp_path / "enc")
     for a, b in zip(jax.tree.leaves(saved), jax.tree.leaves(params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_mean_of_tokens_without_directions_cannot_tell_where_the_marker_is(tmp_path):
+    # The same marker at three longitudes gives three token sets that differ only in order; a
+    # readout that ignores order (the mean) is at chance on held-out frames, and the choice of
+    # readout, directions and pooling is recorded with the result.
+    rng = np.random.default_rng(3)
+    _dataset(tmp_path / "train", rng, 6)
+    _dataset(tmp_path / "held", rng, 3)
+    out = tmp_path / "probe.json"
+    argv = ["--data", str(tmp_path / "train"), "--heldout", str(tmp_path / "held"),
+            "--grid", "2,4", "--frames", "0,1", "--steps", "150", "--readout", "mean",
+            "--out", str(out)]  # fmt: skip
+    assert probe_pano.main(argv) == 0
+    r = json.loads(out.read_text())
+    assert (r["readout"], r["directions"], r["pooling"]) == ("mean", False, "mean")
+    assert r["heldout_accuracy"]["all"] <= 0.6, r  # chance is 1/3
+    argv += ["--readout", "attention", "--directions", "--pooling", "mean_max"]
+    assert probe_pano.main(argv) == 0
+    r = json.loads(out.read_text())
+    assert (r["readout"], r["directions"], r["pooling"]) == ("attention", True, "mean_max")

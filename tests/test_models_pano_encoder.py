@@ -115,6 +115,27 @@ def test_adaptive_pool_matches_torch_bins():
     np.testing.assert_allclose(pe.adaptive_avg_pool(jnp.asarray(even), (4, 8)), blocks, atol=1e-6)
 
 
+def test_max_pooling_keeps_a_target_a_few_pixels_wide():
+    # Adaptive max pooling over the average pool's bins (non-divisible sizes included), and why
+    # the adapter offers it: one hot feature pixel is the cell's whole maximum, and 1/64 of its
+    # mean at a 4x8 grid of a 32x64 feature map.
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2, 10, 20, 3)).astype(np.float32)
+    pooled = np.asarray(pe.adaptive_max_pool(jnp.asarray(x), (4, 8)))
+    for i, (r0, r1) in enumerate(pe._pool_bins(10, 4)):
+        for j, (c0, c1) in enumerate(pe._pool_bins(20, 8)):
+            np.testing.assert_array_equal(pooled[:, i, j], x[:, r0:r1, c0:c1].max(axis=(1, 2)))
+    spot = np.zeros((1, 32, 64, 1), np.float32)
+    spot[0, 9, 40] = 1.0
+    assert float(pe.adaptive_max_pool(jnp.asarray(spot), (4, 8))[0, 1, 5, 0]) == 1.0
+    assert float(pe.adaptive_avg_pool(jnp.asarray(spot), (4, 8))[0, 1, 5, 0]) == 1.0 / 64
+    adapter = pe.PanoTokenAdapter(width=6, grid=(4, 8), hidden=8, pooling="mean_max")
+    variables = adapter.init(_key(0), jnp.asarray(spot))
+    assert variables["params"]["mlp_in"]["kernel"].shape == (2, 8)  # mean and max of 1 feature
+    with pytest.raises(ValueError, match="pooling must be 'mean' or 'mean_max'"):
+        pe.PanoTokenAdapter(width=6, grid=(4, 8), pooling="median").init(_key(0), spot)
+
+
 def test_token_count_independent_of_resolution(encoders):
     params, apply = encoders[False]
     adapter = pe.PanoTokenAdapter(width=24, grid=(8, 16), hidden=32)

@@ -322,6 +322,17 @@ def adaptive_avg_pool(x, grid: tuple[int, int]):
     return pooled.astype(x.dtype)
 
 
+def _pool_bins(n_in: int, n_out: int) -> list[tuple[int, int]]:
+    """The [start, end) of each bin of adaptive pooling along one axis (adaptive_pool_matrix)."""
+    return [((i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)) for i in range(n_out)]
+
+
+def adaptive_max_pool(x, grid: tuple[int, int]):
+    """Adaptive max pooling [b, h, w, c] → [b, gh, gw, c], over the average pool's bins."""
+    rows = jnp.stack([x[:, s:e].max(axis=1) for s, e in _pool_bins(x.shape[1], grid[0])], 1)
+    return jnp.stack([rows[:, :, s:e].max(axis=2) for s, e in _pool_bins(x.shape[2], grid[1])], 2)
+
+
 class PanoTokenAdapter(nn.Module):
     """Dense features [b, h, w, c] → panorama tokens [b, gh·gw, width] (row-major grid order).
 
@@ -344,6 +355,9 @@ class PanoTokenAdapter(nn.Module):
     # a learned embedding per grid cell added to its token (as ViTs add theirs), so that an
     # attention key can say which cell it comes from at full rank
     position_embedding: bool = False
+    # "mean" (the paper's adaptive average pooling) or "mean_max": the cell's maximum of each
+    # feature beside its mean, so that a target a few feature pixels wide is not averaged away
+    pooling: str = "mean"
 
     @nn.compact
     def __call__(self, features):
@@ -358,6 +372,10 @@ class PanoTokenAdapter(nn.Module):
             rays = jnp.broadcast_to(rays[None], (b, h, w, 3))
             features = jnp.concatenate([features, rays], axis=-1)  # [b, h, w, c + 3]
         pooled = adaptive_avg_pool(features, self.grid)  # [b, gh, gw, c (+ 3)]
+        if self.pooling == "mean_max":
+            pooled = jnp.concatenate([pooled, adaptive_max_pool(features, self.grid)], axis=-1)
+        elif self.pooling != "mean":
+            raise ValueError(f"pooling must be 'mean' or 'mean_max', got {self.pooling!r}")
         tokens = pooled.reshape(pooled.shape[0], -1, pooled.shape[-1]).astype(dtype)
         tokens = nn.Dense(self.hidden or self.width, dtype=dtype, name="mlp_in")(tokens)
         tokens = nn.gelu(tokens)

@@ -77,6 +77,8 @@ class ModelConfig:
     pano_token_directions: bool = True
     # A learned embedding per panorama token (PanoTokenAdapter.position_embedding).
     pano_token_posemb: bool = False
+    # How the adapter pools each cell (PanoTokenAdapter.pooling): "mean" or "mean_max".
+    pano_token_pooling: str = "mean"
     # An auxiliary loss beside flow matching (a departure from the paper, off in its models):
     # a linear head on the panorama expert's mean output token regresses the tracked objects'
     # positions in the robot frame (the sim's privileged state, pano_aux_dim values, metres),
@@ -265,6 +267,7 @@ class PanoVLA(nn.Module):
                 hidden=cfg.adapter_hidden,
                 directions=cfg.pano_token_directions,
                 position_embedding=cfg.pano_token_posemb,
+                pooling=cfg.pano_token_pooling,
             )
         if cfg.pano_aux_dim:
             self.pano_aux_head = nn.Dense(cfg.pano_aux_dim)
