@@ -95,7 +95,11 @@ SMALL_MODEL = ModelConfig(
     max_token_len=128,
     image_size=(56, 56),
     pano_size=(64, 128),
-    pano_token_grid=(4, 8),
+    # The paper's grid: a cell is 8x8 ERP pixels, so the pen holder (2-12 px at 64x128) is as
+    # large a part of its cell as at the paper's 256x512 with 32x32-pixel cells. At 4x8 the
+    # average pool diluted it four times more, and the policy ignored the panorama
+    # (experiments/RESULTS.md, 2026-12-19).
+    pano_token_grid=(8, 16),
     adapter_hidden=256,
     dtype="float32",
     remat=False,

@@ -21,6 +21,13 @@ episode end):
 
 Each figure is reported per spatial setting and pooled; writes ``offline.json`` and
 ``offline.md``.
+
+``panorama_swap`` asks whether the policy reads the panorama at all: frame 0 of the i-th
+"left" and the i-th "right" episode (same state and prompt, the target on opposite sides) are
+queried once with their own panoramas and once with each other's, with the same noise. It
+reports the mean change of the first chunk's mean ω (rad/s) and how often its sign flips. A
+policy that ignores the panorama changes nothing (0 rad/s, no flips) whatever its turn
+agreement; one that reads the side flips the turn.
 """
 
 from __future__ import annotations
@@ -124,10 +131,41 @@ def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold:
     return {
         "checkpoint": str(checkpoint),
         "method": policy.config.method,
+        "panorama_swap": panorama_swap(policy, ds),
         "overall": summarise(rows, threshold),
         "settings": {
             s: summarise([r for r in rows if r["setting"] == s], threshold) for s in settings
         },  # fmt: skip
+    }
+
+
+def panorama_swap(policy, ds: Dataset, sides=("left", "right")) -> dict | None:
+    """{"pairs", "omega_change" rad/s, "flip_rate", "expert_omega" rad/s} of the swap test (see
+    the module docstring), or None without a panorama or without episodes of both sides."""
+    if not ds.has_pano:
+        return None
+    firsts = {s: [e for e in ds.episodes if e["spatial_setting"] == s] for s in sides}
+    n = min(len(v) for v in firsts.values())
+    if n == 0:
+        return None
+    pairs = list(zip(firsts[sides[0]][:n], firsts[sides[1]][:n]))
+    own = [observation(ds.frame(e["start"]), e["instruction"]) for pair in pairs for e in pair]
+    swapped = []
+    for i in range(0, len(own), 2):  # each pair's panoramas exchanged, everything else kept
+        swapped += [dict(own[i], pano=own[i + 1]["pano"]), dict(own[i + 1], pano=own[i]["pano"])]
+
+    def omega(batch):
+        return np.asarray(policy.infer_batch(batch)["actions"])[:, :, OMEGA].mean(axis=1)
+
+    a, b = omega(own), omega(swapped)
+    actions = ds.lowdim()["action"]
+    horizon = policy.config.action_horizon
+    expert = [actions[e["start"] : e["start"] + horizon, OMEGA].mean() for p in pairs for e in p]
+    return {
+        "pairs": n,
+        "omega_change": float(np.abs(a - b).mean()),
+        "flip_rate": float(np.mean(np.sign(a) != np.sign(b))),
+        "expert_omega": float(np.abs(expert).mean()),
     }
 
 
@@ -148,6 +186,19 @@ def table(results: list[dict]) -> str:
             lines.append(
                 f"| {r['method']} | {name} | {s['queries']} | {s['arm_rmse']:.3f} | "
                 f"{100 * s['gripper_acc']:.1f}% | {s['base_rmse']:.3f} | {turn} | {first} |"
+            )
+    swaps = [(r["method"], r["panorama_swap"]) for r in results if r.get("panorama_swap")]
+    if swaps:
+        lines += [
+            "",
+            "| method | left/right pairs | ω change, panoramas swapped (rad/s) | turn flipped | "
+            "expert |ω| (rad/s) |",
+            "|---|---|---|---|---|",
+        ]
+        for method, w in swaps:
+            lines.append(
+                f"| {method} | {w['pairs']} | {w['omega_change']:.3f} | "
+                f"{100 * w['flip_rate']:.0f}% | {w['expert_omega']:.2f} |"
             )
     return "\n".join(lines)
 

@@ -15,7 +15,7 @@
 #
 #   bash experiments/table1_small.sh [OUT_DIR]
 #   TIER=cpu STEPS=12000 EVAL=0 PACK=$OUT METHODS="priv panovla" bash ... /tmp/t1
-#   TIER=cpu PANO_H=64 GRID=4,8 bash ...        (the CPU recipe with a 64x128 ERP)
+#   TIER=cpu PANO_H=64 GRID=8,16 bash ...       (the CPU recipe with a 64x128 ERP)
 #   METHODS="panovla_pre early=panovla_pre" EXTRA_early="data.early_frames=4 data.early_repeat=20"
 #                                               (NAME=METHOD: METHOD's run with EXTRA_NAME added)
 set -uo pipefail
@@ -32,7 +32,7 @@ METHODS=${METHODS:-priv pi05 panovla pi05_pano pi05_stacked_pano}
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-1000}
 PY=${PY:-python3}
 case "$TIER" in
-  small) tier_image=56 tier_pano=64 tier_grid=4,8 tier_encoder=small ;;
+  small) tier_image=56 tier_pano=64 tier_grid=8,16 tier_encoder=small ;;
   cpu) tier_image=28 tier_pano=16 tier_grid=2,4 tier_encoder=tiny ;;
   *) echo "TIER must be small or cpu, got $TIER" >&2; exit 2 ;;
 esac

@@ -79,3 +79,33 @@ def test_offline_eval_on_held_out_episodes_writes_per_setting_tables(tmp_path, c
     assert "| panovla | all |" in table and table == capsys.readouterr().out.split("wrote")[0]
     assert offline_eval.main(["--checkpoint", str(run), "--data", str(tmp_path / "nope")]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_the_panorama_swap_moves_only_a_policy_that_reads_the_panorama(tmp_path):
+    import dataclasses
+
+    import jax
+
+    from experiments import policies
+
+    rng = np.random.default_rng(3)
+    data = tmp_path / "sides"
+    with DatasetWriter(data) as w:
+        for setting in ("left", "right", "left", "right", "front"):
+            ep = synthetic_episode(rng, num_frames=4, image_size=(36, 28), pano_height=20)
+            ep.spatial_setting = setting
+            ep.pano = np.full_like(ep.pano, 230 if setting == "left" else 20)  # unmistakable
+            w.add_episode(ep)
+    ds = offline_eval.Dataset(data)
+    tok = support.make_tokenizer(tmp_path)
+    results = {}
+    for method in ("panovla", "pi05"):
+        cfg = support.train_config(dataclasses.replace(support.MODEL, method=method), tok)
+        # weights 4x the helper's 0.05, so that the random panorama path moves the actions
+        params = jax.tree.map(lambda x: 4 * x, support.random_params(cfg.model))
+        run = support.write_checkpoint(tmp_path / method, cfg, params, support.norm_stats())
+        results[method] = offline_eval.panorama_swap(policies.load_policy(run), ds)
+    assert results["panovla"]["pairs"] == results["pi05"]["pairs"] == 2
+    assert results["panovla"]["omega_change"] > 1e-4
+    assert results["pi05"]["omega_change"] == 0.0 and results["pi05"]["flip_rate"] == 0.0
+    assert results["pi05"]["expert_omega"] > 0
