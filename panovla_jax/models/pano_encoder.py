@@ -300,6 +300,11 @@ class PanoEncoder(nn.Module):
         return features, aux
 
 
+def _pool_bins(n_in: int, n_out: int) -> list[tuple[int, int]]:
+    """The [start, end) of each bin of adaptive pooling along one axis, as torch's."""
+    return [((i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)) for i in range(n_out)]
+
+
 def adaptive_pool_matrix(n_in: int, n_out: int) -> np.ndarray:
     """[n_out, n_in] averaging weights of adaptive average pooling along one axis.
 
@@ -307,9 +312,7 @@ def adaptive_pool_matrix(n_in: int, n_out: int) -> np.ndarray:
     so bins may overlap when n_out does not divide n_in.
     """
     matrix = np.zeros((n_out, n_in), dtype=np.float32)
-    for i in range(n_out):
-        start = (i * n_in) // n_out
-        end = -((-(i + 1) * n_in) // n_out)
+    for i, (start, end) in enumerate(_pool_bins(n_in, n_out)):
         matrix[i, start:end] = 1.0 / (end - start)
     return matrix
 
@@ -320,11 +323,6 @@ def adaptive_avg_pool(x, grid: tuple[int, int]):
     cols = jnp.asarray(adaptive_pool_matrix(x.shape[2], grid[1]))
     pooled = jnp.einsum("ih,bhwc,jw->bijc", rows, x.astype(jnp.float32), cols)
     return pooled.astype(x.dtype)
-
-
-def _pool_bins(n_in: int, n_out: int) -> list[tuple[int, int]]:
-    """The [start, end) of each bin of adaptive pooling along one axis (adaptive_pool_matrix)."""
-    return [((i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)) for i in range(n_out)]
 
 
 def adaptive_max_pool(x, grid: tuple[int, int]):

@@ -73,7 +73,8 @@ class ModelConfig:
     pano_token_grid: tuple[int, int] = (8, 16)  # adapter's pooled grid: N_p = rows * cols
     adapter_hidden: int = 1024  # hidden width of the token adapter MLP
     # Each panorama token carries its cell's viewing direction (PanoTokenAdapter.directions):
-    # without it the panorama expert cannot tell a target on the left from one on the right.
+    # otherwise only RoPE's 1-D token order says where a token looks, since the encoder is
+    # roll-equivariant and the adapter works per token.
     pano_token_directions: bool = True
     # A learned embedding per panorama token (PanoTokenAdapter.position_embedding).
     pano_token_posemb: bool = False
@@ -82,9 +83,9 @@ class ModelConfig:
     # An auxiliary loss beside flow matching (a departure from the paper, off in its models):
     # a linear head on the panorama expert's mean output token regresses the tracked objects'
     # positions in the robot frame (the sim's privileged state, pano_aux_dim values, metres),
-    # weighted by pano_aux_weight. Flow matching alone let the CPU-size policy ignore which
-    # side the target is on; this asks the panorama expert to put it in every token, where
-    # the action expert's attention average can read it (experiments/RESULTS.md).
+    # weighted by pano_aux_weight. It asks the panorama expert to put where the targets are
+    # into every token. Tried when the CPU-size policy ignored the target's side; it did not
+    # help there, and the 4x8 adapter grid turned out to be the cause (experiments/RESULTS.md).
     pano_aux_dim: int = 0
     pano_aux_weight: float = 0.0
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
