@@ -1,5 +1,6 @@
 """The grain loader: batch structure, exact resume in a fresh process, sharding, workers."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -23,6 +24,38 @@ from panovla_jax import embodiment
 
 IMG, PANO = (32, 32), (16, 32)
 COMMON = dict(image_size=IMG, pano_size=PANO, action_horizon=8, model_action_dim=32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Data:
+    """The fields of DataConfig that loader_for_training reads."""
+
+    dataset: str
+    tokenizer: str = ""
+    norm_stats: str = ""
+    num_workers: int = 0
+    augment: bool = False
+    privileged_state: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """The fields of ModelConfig that loader_for_training reads."""
+
+    image_size: tuple = IMG
+    pano_size: tuple = PANO
+    action_horizon: int = 8
+    action_dim: int = 32
+    max_token_len: int = 48
+    pano_aux_dim: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Cfg:
+    data: Data
+    model: Model = Model()
+    seed: int = 0
+
 
 # Run in fresh interpreters: the loader's state must carry everything a restart needs.
 WORKER = textwrap.dedent(
@@ -218,7 +251,6 @@ def test_worker_processes_give_the_same_stream_and_restore(dataset):
 
 
 def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp_path):
-    import dataclasses
     import pickle
 
     from data_pipeline.loader import loader_for_training
@@ -228,29 +260,6 @@ def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp
     model_path = train_tiny_sentencepiece(
         tmp_path / "tok", ["please move pen to the left", "please move pen to the right"] * 20
     )
-
-    @dataclasses.dataclass(frozen=True)
-    class Data:
-        dataset: str
-        tokenizer: str
-        norm_stats: str = ""
-        num_workers: int = 0
-        augment: bool = False
-        privileged_state: bool = False
-
-    @dataclasses.dataclass(frozen=True)
-    class Model:
-        image_size: tuple = IMG
-        pano_size: tuple = PANO
-        action_horizon: int = 8
-        action_dim: int = 32
-        max_token_len: int = 48
-
-    @dataclasses.dataclass(frozen=True)
-    class Cfg:
-        data: Data
-        model: Model = Model()
-        seed: int = 0
 
     cfg = Cfg(Data(dataset=str(dataset), tokenizer=str(model_path)))
     loader, stats = loader_for_training(cfg, 2)
@@ -325,7 +334,6 @@ def test_early_frames_repeat_within_each_epoch(dataset):
 def test_the_auxiliary_target_is_each_frames_object_positions_and_its_size_is_checked(
     dataset, tmp_path
 ):
-    import dataclasses
 
     from data_pipeline.loader import loader_for_training
     from data_pipeline.stats import main as stats_main
@@ -351,33 +359,9 @@ def test_the_auxiliary_target_is_each_frames_object_positions_and_its_size_is_ch
         assert "pano_target" not in b["observation"]  # the model never sees it as input
     loader.close()
 
-    @dataclasses.dataclass(frozen=True)
-    class Data:
-        dataset: str
-        tokenizer: str = ""
-        norm_stats: str = ""
-        num_workers: int = 0
-        augment: bool = False
-        privileged_state: bool = False
-
-    @dataclasses.dataclass(frozen=True)
-    class Model:
-        pano_aux_dim: int
-        image_size: tuple = IMG
-        pano_size: tuple = PANO
-        action_horizon: int = 8
-        action_dim: int = 32
-        max_token_len: int = 48
-
-    @dataclasses.dataclass(frozen=True)
-    class Cfg:
-        data: Data
-        model: Model
-        seed: int = 0
-
     with pytest.raises(
         DatasetError, match=r"extra has 6 values per frame, model.pano_aux_dim is 5"
     ):
-        loader_for_training(Cfg(Data(str(root)), Model(5)), 2)
+        loader_for_training(Cfg(Data(str(root)), Model(pano_aux_dim=5)), 2)
     with pytest.raises(DatasetError, match=r"pano_aux_dim=6 needs the 'privileged_state' extra"):
-        loader_for_training(Cfg(Data(str(dataset)), Model(6)), 2)
+        loader_for_training(Cfg(Data(str(dataset)), Model(pano_aux_dim=6)), 2)
