@@ -74,16 +74,12 @@ class FrameSource:
         self._dataset = Dataset(root)
         self._privileged = privileged
         self._pano_target = pano_target
-        has_extra = PRIVILEGED_EXTRA in self._dataset.features.get("extras", {})
-        if privileged and not has_extra:
+        wanted = [n for n, on in [("data.privileged_state", privileged),
+                                  ("model.pano_aux_dim", pano_target)] if on]  # fmt: skip
+        if wanted and PRIVILEGED_EXTRA not in self._dataset.features.get("extras", {}):
             raise ValueError(
                 f"{root}: no {PRIVILEGED_EXTRA!r} extra in this dataset (collect it again with "
-                "experiments.collect) but data.privileged_state is set"
-            )
-        if pano_target and not has_extra:
-            raise ValueError(
-                f"{root}: no {PRIVILEGED_EXTRA!r} extra in this dataset (collect it again with "
-                "experiments.collect) but model.pano_aux_dim is set"
+                f"experiments.collect) but {' and '.join(wanted)} is set"
             )
         self._horizon = action_horizon
         self._episodes = self._dataset.episodes
@@ -439,6 +435,6 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         privileged=data.privileged_state,
         early_frames=getattr(data, "early_frames", 0),
         early_repeat=getattr(data, "early_repeat", 1),
-        pano_target=getattr(model, "pano_aux_dim", 0) > 0,
+        pano_target=aux_dim > 0,
     )
     return loader, norm_stats
