@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -119,9 +120,16 @@ def evaluate_policy(
     progress: bool = True,
     backend: str = "mjx",
     pano_source: str = "direct",
+    layouts: dict[str, list] | None = None,
 ) -> dict:
     """Every trial of every setting of one task, for one policy (``label`` names it in the
-    results: its run directory, or ``random:<config>``)."""
+    results: its run directory, or ``random:<config>``).
+
+    layouts: reset keys per setting to start the trials from instead of fresh ones from
+    ``seed`` (twin only; :func:`dataset_layouts`), e.g. a training set's own layouts, which
+    tells fitting from generalisation."""
+    if layouts is not None and backend != "twin":
+        raise ValueError("layouts from a dataset are evaluated with --backend twin")
     cfg = policy.config
     fn = policy_fn_for(policy)
     privileged = bool(policy.metadata.get("privileged_state", False))
@@ -137,10 +145,14 @@ def evaluate_policy(
         for b in tqdm(
             range(batches), desc=f"{Path(label).name} {task}/{setting}", disable=not progress
         ):
-            rng = jax.random.fold_in(jax.random.key(seed), b)
-            res = loop.run(
-                fn, rng, steps_per_chunk=steps_per_chunk, video_envs=video_envs if not frames else 0
-            )
+            video = video_envs if not frames else 0
+            if layouts is None:
+                rng = jax.random.fold_in(jax.random.key(seed), b)
+                res = loop.run(fn, rng, steps_per_chunk=steps_per_chunk, video_envs=video)
+            else:
+                keys = layouts[setting][b * loop.num_envs : (b + 1) * loop.num_envs]
+                keys += keys[:1] * (loop.num_envs - len(keys))  # fill the last batch
+                res = loop.run_from(fn, keys, steps_per_chunk=steps_per_chunk, video_envs=video)
             frames = frames or res.frames
             setting_stages.append(res.stages)
             timing["policy_s"] += res.policy_s
@@ -161,6 +173,25 @@ def evaluate_policy(
         "timing": timing,
         "frames": frames,
     }
+
+
+def dataset_layouts(dataset: str, task: str, settings: list[str], per_setting: int) -> dict:
+    """The first ``per_setting`` recorded reset keys of each setting of ``task`` in a dataset:
+    {setting: [key]}. Raises ValueError when a setting has fewer episodes."""
+    ds = Dataset(dataset)
+    layouts = {s: [] for s in settings}
+    for i, e in enumerate(ds.episodes):
+        s = e.get("spatial_setting")
+        if e["task"] == task and s in layouts and len(layouts[s]) < per_setting:
+            key = reset_key_data(ds.episode(i), f"{dataset} episode {i}")
+            layouts[s].append(jax.random.wrap_key_data(key))
+    short = {s: len(k) for s, k in layouts.items() if len(k) < per_setting}
+    if short:
+        raise ValueError(
+            f"{dataset}: {per_setting} {task} layouts wanted per setting, found "
+            + ", ".join(f"{s}: {n}" for s, n in short.items())
+        )
+    return layouts
 
 
 def evaluate_replay(
@@ -294,11 +325,16 @@ def _settings_for(task_name: str, requested: list[str] | None) -> list[str]:
 def _policies(args):
     """(label, policy) for each checkpoint, or the one fresh-weight policy of --config."""
     if args.config:
-        policy = policies.fresh_policy(args.config, args.overrides, num_steps=args.num_steps)
+        policy = policies.fresh_policy(
+            args.config, args.overrides, num_steps=args.num_steps, noise_scale=args.noise_scale
+        )
         yield f"random:{args.config}", policy
         return
     for ckpt in args.checkpoint:
-        yield ckpt, policies.load_policy(ckpt, num_steps=args.num_steps)
+        yield (
+            ckpt,
+            policies.load_policy(ckpt, num_steps=args.num_steps, noise_scale=args.noise_scale),
+        )
 
 
 def run(args) -> list[dict]:
@@ -319,13 +355,17 @@ def run(args) -> list[dict]:
             r["wall_s"] = time.time() - t0
             r["protocol"] = "replay"
             task_results.append(r)
+        counts = trial_counts(task, settings, args)
+        layouts = None
+        if args.layouts_from and policies:
+            layouts = dataset_layouts(args.layouts_from, task, settings, max(counts.values()))
         for label, policy in policies:
             t0 = time.time()
             r = evaluate_policy(
                 policy,
                 label,
                 task,
-                trials=trial_counts(task, settings, args),
+                trials=counts,
                 settings=settings,
                 envs=args.envs,
                 steps_per_chunk=args.steps_per_chunk,
@@ -334,9 +374,13 @@ def run(args) -> list[dict]:
                 video_envs=args.video_envs,
                 backend=backend,
                 pano_source=args.pano_source,
+                layouts=layouts,
             )
             r["wall_s"] = time.time() - t0
             r["protocol"] = protocol_name(args)
+            if layouts is not None:
+                r["layouts_from"] = str(args.layouts_from)
+            r["sampler"] = {"num_steps": policy.num_steps, "noise_scale": policy.noise_scale}
             t = r["timing"]
             busy = t["policy_s"] + t["sim_s"] + t["render_s"]
             t["env_steps_per_s"] = t["env_steps"] / max(busy, 1e-9)
@@ -371,6 +415,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps-per-chunk", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=None, help="episode length (task default)")
     p.add_argument("--num-steps", type=int, default=10, help="flow steps per chunk")
+    p.add_argument(
+        "--noise-scale", type=float, default=1.0,
+        help="the flow's starting noise × this (1: sample the policy; 0: its deterministic chunk)",
+    )  # fmt: skip
     p.add_argument("--video-envs", type=int, default=2, help="envs shown in the mp4 (0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -383,14 +431,26 @@ def main(argv=None) -> int:
         default="fisheye",
         help="the ERP stitched from the dual fisheye (as collect's default) or ray-cast directly",
     )
+    p.add_argument(
+        "--layouts-from", metavar="DATASET",
+        help="start each trial from a recorded episode's reset key (e.g. the training set's:"
+        " fitting vs generalisation); twin backend",
+    )  # fmt: skip
     p.add_argument("--out", default="runs/eval")
     args = p.parse_args(argv)
     if args.overrides and not args.config:
         p.error("overrides apply to --config only")
+    if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
+        p.error(f"--noise-scale must be finite and >= 0, got {args.noise_scale}")
+    if args.layouts_from and args.replay:
+        p.error("--layouts-from is for policies; --replay already uses its dataset's layouts")
     for ckpt in list(args.checkpoint or ()) + ([args.replay] if args.replay else []):
         if not Path(ckpt).exists():
             print(f"error: no checkpoint directory {ckpt}", file=sys.stderr)
             return 2
+    if args.layouts_from and not Path(args.layouts_from).is_dir():
+        print(f"error: no dataset directory {args.layouts_from}", file=sys.stderr)
+        return 2
     try:
         results = run(args)
     except (ValueError, FileNotFoundError, KeyError, policies.PolicyError) as e:

@@ -280,12 +280,15 @@ def load_policy(
     tokenizer: str | None = None,
     norm_stats: str | None = None,
     num_steps: int = 10,
+    noise_scale: float = 1.0,
     seed: int = 0,
 ) -> Policy:
     """A run's policy with its training transforms (not yet warm); metadata says what was
     loaded (checkpoint, step, config name, norm-stats and tokenizer sources)."""
     factory = make_transforms_factory(checkpoint, norm_stats, tokenizer)
-    policy = load_policy_with(checkpoint, factory, step=step, num_steps=num_steps, seed=seed)
+    policy = load_policy_with(
+        checkpoint, factory, step=step, num_steps=num_steps, noise_scale=noise_scale, seed=seed
+    )
     policy.metadata.update(
         config=factory.sources["name"],
         norm_stats_source=factory.sources["norm_stats"],
@@ -299,7 +302,7 @@ def load_policy(
 
 
 def fresh_policy(config_name: str, overrides=(), tokenizer: str | None = None,
-                 num_steps: int = 10) -> Policy:  # fmt: skip
+                 num_steps: int = 10, noise_scale: float = 1.0) -> Policy:  # fmt: skip
     """A policy of a named config with fresh random weights, for benchmarks that need no
     checkpoint.
 
@@ -315,4 +318,5 @@ def fresh_policy(config_name: str, overrides=(), tokenizer: str | None = None,
         tokenizer = str(tiny_tokenizer(tempfile.mkdtemp()))
     input_t, output_t = build_transforms(identity_norm_stats(), cfg.model, tokenizer)
     return Policy(model, params, input_transform=input_t, output_transform=output_t,
-                  num_steps=num_steps, metadata={"config": cfg.name})  # fmt: skip
+                  num_steps=num_steps, noise_scale=noise_scale,
+                  metadata={"config": cfg.name})  # fmt: skip

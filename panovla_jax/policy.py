@@ -247,10 +247,12 @@ def action_limits() -> dict:
 
 
 @functools.cache
-def _sampler(model: PanoVLAModel, num_steps: int):
+def _sampler(model: PanoVLAModel, num_steps: int, noise_scale: float):
     """The jitted sampler of a model; shared by every policy of an equal model (one compile)."""
     return jax.jit(
-        lambda params, rng, obs: model.sample_actions(params, rng, obs, num_steps=num_steps)
+        lambda params, rng, obs: model.sample_actions(
+            params, rng, obs, num_steps=num_steps, noise_scale=noise_scale
+        )
     )
 
 
@@ -307,15 +309,19 @@ class Policy:
         input_transform: InputTransform,
         output_transform: OutputTransform,
         num_steps: int = 10,
+        noise_scale: float = 1.0,
         seed: int = 0,
         metadata: Mapping | None = None,
         fisheye_fov: float = spherical.DEFAULT_FISHEYE_FOV,
     ):
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        if not (math.isfinite(noise_scale) and noise_scale >= 0):
+            raise ValueError(f"noise_scale must be finite and >= 0, got {noise_scale}")
         self.model = model
         self.config = model.config
         self.num_steps = int(num_steps)
+        self.noise_scale = float(noise_scale)  # the flow's starting-noise temperature
         self.seed = int(seed)
         self.fisheye_fov = float(fisheye_fov)  # radians, of each lens of a dual-fisheye 'pano'
         if not math.pi + spherical.DEFAULT_BLEND_WIDTH <= self.fisheye_fov < 2 * math.pi:
@@ -328,7 +334,7 @@ class Policy:
         self._input_transform = input_transform
         self._output_transform = output_transform
         self._rng = jax.random.key(self.seed)
-        self._sample = _sampler(model, self.num_steps)
+        self._sample = _sampler(model, self.num_steps, self.noise_scale)
         self._expected = _expected_sample(model.config)
         cfg = model.config
         self.metadata = {
@@ -343,6 +349,7 @@ class Policy:
             "pano_size": list(cfg.pano_size),
             "control_hz": embodiment.CONTROL_HZ,
             "num_steps": self.num_steps,
+            "noise_scale": self.noise_scale,
             "seed": self.seed,
             "observation_keys": list(OBSERVATION_KEYS),
             "action_limits": action_limits(),
@@ -549,6 +556,7 @@ def load_policy(
     *,
     step: int | None = None,
     num_steps: int = 10,
+    noise_scale: float = 1.0,
     seed: int = 0,
 ) -> Policy:
     """A policy from a training (or imported) checkpoint.
@@ -577,6 +585,7 @@ def load_policy(
         input_transform=input_transform,
         output_transform=output_transform,
         num_steps=num_steps,
+        noise_scale=noise_scale,
         seed=seed,
         # The run's name, not its path: metadata goes to every client.
         metadata={"checkpoint": _run_name(directory), "step": int(meta.get("step", -1))},

@@ -5,6 +5,8 @@ import os
 import sys
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -99,15 +101,47 @@ def test_the_paper_protocol_in_the_twin_spreads_15_trials_over_the_settings(tiny
     assert (out / "rollouts_move_pen.mp4").stat().st_size > 0
 
 
-def test_replayed_expert_actions_succeed_through_the_cli(tmp_path):
-    data = tmp_path / "data"
+@pytest.fixture(scope="module")
+def expert_data(tmp_path_factory):
+    data = tmp_path_factory.mktemp("expert") / "data"
     argv = ["--task", "move_pen", "--episodes", "3", "--out", str(data), "--image-size", "8",
             "--pano-height", "8"]  # fmt: skip
     assert collect.main(argv) == 0
     assert stats.main([str(data)]) == 0
+    return data
+
+
+def test_replayed_expert_actions_succeed_through_the_cli(expert_data, tmp_path):
     out = tmp_path / "eval"
-    rc = evaluate.main(["--replay", str(data), "--task", "move_pen", "--out", str(out)])
+    rc = evaluate.main(["--replay", str(expert_data), "--task", "move_pen", "--out", str(out)])
     assert rc == 0
     (r,) = json.loads((out / "results.json").read_text())
     assert r["method"] == "expert replay" and r["protocol"] == "replay"
     assert r["overall"]["num_trials"] == 3 and r["overall"]["sr"] == 1.0
+
+
+def test_trials_start_from_a_datasets_recorded_layouts(expert_data, tiny_run, tmp_path, capsys):
+    from data_pipeline import Dataset
+    from data_pipeline.replay import reset_key_data
+
+    ds = Dataset(expert_data)
+    setting = ds.episodes[0]["spatial_setting"]
+    (key,) = evaluate.dataset_layouts(str(expert_data), "move_pen", [setting], 1)[setting]
+    recorded = reset_key_data(ds.episode(0), "episode 0")
+    np.testing.assert_array_equal(jax.random.key_data(key), recorded)
+    # The twin resets to the recorded episode's first state from that key.
+    loop = evaluate.closed_loop("move_pen", 1, setting, None, 8, 8, "twin")
+    loop.envs[0].reset(key, setting)
+    np.testing.assert_allclose(loop.observe()["state"][0], ds.episode(0).state[0], atol=1e-5)
+
+    argv = ["--checkpoint", str(tiny_run), "--task", "move_pen", "--setting", setting,
+            "--backend", "twin", "--max-steps", "4", "--steps-per-chunk", "4",
+            "--video-envs", "0", "--layouts-from", str(expert_data)]  # fmt: skip
+    assert evaluate.main([*argv, "--trials", "1", "--out", str(tmp_path / "a")]) == 0
+    (r,) = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert r["layouts_from"] == str(expert_data) and r["overall"]["num_trials"] == 1
+    # More trials than the dataset has layouts of that setting: one line saying so.
+    assert evaluate.main([*argv, "--trials", "5", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    have = sum(e["spatial_setting"] == setting for e in ds.episodes)
+    assert "layouts wanted per setting" in err and f"{setting}: {have}" in err

@@ -45,7 +45,7 @@ def transforms(tokenizer):
     return build_transforms(support.norm_stats(), support.MODEL, tokenizer)
 
 
-def _policy(transforms, *, params=None, seed=0):
+def _policy(transforms, *, params=None, seed=0, noise_scale=1.0):
     input_t, output_t = transforms
     return Policy(
         PanoVLAModel(support.MODEL),
@@ -53,6 +53,7 @@ def _policy(transforms, *, params=None, seed=0):
         input_transform=Recorder(input_t),
         output_transform=Recorder(output_t),
         seed=seed,
+        noise_scale=noise_scale,
     )
 
 
@@ -147,6 +148,19 @@ def test_the_seed_picks_the_noise(policy, transforms):
     obs = support.raw_observation(0)
     reseeded = _policy(transforms, seed=1)
     assert not np.allclose(reseeded.infer(obs)["actions"], policy.infer(obs)["actions"])
+
+
+def test_zero_noise_scale_gives_the_same_chunk_whatever_the_seed(policy, transforms):
+    obs = support.raw_observation(0)
+    params = policy._params
+    a, b = (_policy(transforms, params=params, seed=s, noise_scale=0.0) for s in (0, 1))
+    centre = a.infer(obs)["actions"]
+    np.testing.assert_array_equal(b.infer(obs)["actions"], centre)
+    assert a.metadata["noise_scale"] == 0.0
+    # ... and it is not the sampled chunk: the temperature reaches the sampler.
+    assert not np.allclose(centre, policy.infer(obs)["actions"])
+    with pytest.raises(ValueError, match="noise_scale"):
+        _policy(transforms, params=params, noise_scale=-0.5)
 
 
 def test_non_finite_model_output_is_never_returned(transforms):

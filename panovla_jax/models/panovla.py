@@ -563,13 +563,23 @@ class PanoVLAModel:
         return nn.apply(run, self.inference_module)({"params": params})
 
     def sample_actions(
-        self, params: dict, rng: jax.Array, observation: Observation, num_steps: int = 10
+        self,
+        params: dict,
+        rng: jax.Array,
+        observation: Observation,
+        num_steps: int = 10,
+        noise_scale: float = 1.0,
     ) -> jax.Array:
-        """Euler integration of the flow from noise at t = 1 to actions at t = 0: [b, H, A]."""
+        """Euler integration of the flow from noise at t = 1 to actions at t = 0: [b, H, A].
+
+        noise_scale multiplies the starting noise (a sampling temperature): 1 samples the
+        learned distribution, 0 integrates from its centre, a deterministic chunk near the
+        conditional mode that trades diversity for precision.
+        """
         cfg = self.config
         b = observation.batch_size
         kv_cache, context_mask = self.encode_context(params, observation)
-        x = jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
+        x = noise_scale * jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
         dt = -1.0 / num_steps
         mods = None
         if cfg.precompute_adarms:
