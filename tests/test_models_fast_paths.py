@@ -103,6 +103,17 @@ def test_auto_attention_on_a_gpu_calls_cudnn_for_a_whole_pass_only(monkeypatch):
     assert seen == ["cudnn"]
 
 
+def test_the_sampler_keeps_the_einsum_in_gemma_under_auto():
+    cfg = configs.load_config("debug_panovla").model
+    auto = PanoVLAModel(dataclasses.replace(cfg, attn_impl="auto"))
+    # Training passes choose per pass; the sampler's prefix fill lost with cuDNN (round 5).
+    assert auto.module.config.attn_impl == "auto"
+    assert auto.inference_module.config.attn_impl == "einsum"
+    assert auto.inference_module.config.vision_attn_impl == cfg.vision_attn_impl
+    named = PanoVLAModel(dataclasses.replace(cfg, attn_impl="cudnn"))
+    assert named.inference_module.config.attn_impl == "cudnn"  # asked for by name: kept
+
+
 def test_auto_attention_on_the_cpu_is_the_reference():
     input_mask, ar = _layout()
     mask = gemma.make_attn_mask(input_mask, ar)

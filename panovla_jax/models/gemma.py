@@ -218,7 +218,9 @@ def choose_attention(implementation: str, backend: str, dtype, t: int, s: int) -
     attention over a whole pass (t == s: a training pass, the sampler's prefix fill; the PanoVLA
     step −8.6%, pi05 fwd+bwd −8.6..−8.9%) and loses few queries over a longer cache (t < s: the
     32 action queries of each flow step, 5.3x the einsum's time, +18.7 ms per chunk). It takes
-    bf16/fp16 only and runs only on a GPU, so float32 models and the CPU get the einsum.
+    bf16/fp16 only and runs only on a GPU, so float32 models and the CPU get the einsum. The
+    sampler's prefix fill at batch 1 was slower with cuDNN (round 5), so the PanoVLA sampler
+    asks for the einsum there (``PanoVLAModel.inference_module``).
     """
     if implementation != "auto":
         return implementation

@@ -432,8 +432,17 @@ class PanoVLAModel:
     @property
     def inference_module(self) -> PanoVLA:
         """The module the KV-cached sampler runs: the same parameters, layers unrolled when
-        `config.inference_unroll`."""
-        return PanoVLA(self.config, unroll_layers=self.config.inference_unroll)
+        `config.inference_unroll`, and under ``attn_impl="auto"`` the einsum in Gemma.
+
+        Gemma's "auto" gives cuDNN to every whole pass, the sampler's prefix fill included; at
+        batch 1 that fill was slower with it: the chunk took 32.90 ms against 31.19 ms with the
+        einsum (H200, round 5 of BENCHMARKS.md), while training gained 8.6%. A named kernel is
+        kept, so ``attn_impl=cudnn`` still times cuDNN in sampling.
+        """
+        cfg = self.config
+        if cfg.attn_impl == "auto":
+            cfg = dataclasses.replace(cfg, attn_impl="einsum")
+        return PanoVLA(cfg, unroll_layers=cfg.inference_unroll)
 
     def init(self, rng: jax.Array, batch_size: int = 1) -> dict:
         """Fresh float32 parameters (every block of the method)."""
