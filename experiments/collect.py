@@ -37,7 +37,7 @@ from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
 from sim.cameras import Cameras, frame_poses
 from sim.env import FISHEYE_CAMERA, MujocoEnv
-from sim.experts import ActionNoise, ArmIK, make_expert, run_episode
+from sim.experts import MAX_STANDOFF, ActionNoise, ArmIK, make_expert, run_episode
 from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
 
@@ -67,6 +67,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         "rad/s; e.g. 0.02,0.02,0.1), record the expert's own; the executed commands go to the "
         f"extra {EXECUTED_ACTION_EXTRA!r}",
     )  # fmt: skip
+    p.add_argument(
+        "--standoff", type=float, default=0.0, metavar="M",
+        help="move each pick/place drive goal by up to M metres forward and sideways (uniform; "
+        "max 0.08), so that the arm reaches from varied base poses",
+    )  # fmt: skip
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100")
@@ -85,6 +90,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--keep-fisheye stores the dual-fisheye pair of --pano-source fisheye")
     if args.max_steps is not None and args.max_steps < 1:
         p.error(f"--max-steps must be >= 1, got {args.max_steps}")
+    if not 0.0 <= args.standoff <= MAX_STANDOFF:
+        p.error(f"--standoff must be in [0, {MAX_STANDOFF}] m, got {args.standoff}")
     return args
 
 
@@ -94,12 +101,12 @@ class Collector:
     def __init__(
         self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
         pano_source: str = "direct", keep_fisheye: bool = False,
-        noise: ActionNoise | None = None,
+        noise: ActionNoise | None = None, standoff: float = 0.0,
     ):  # fmt: skip
         self.task = get_task(task_name)
         self.noise = noise
         self.env = MujocoEnv(task_name, max_steps=max_steps)
-        self.expert = make_expert(self.env, ArmIK())
+        self.expert = make_expert(self.env, ArmIK(), standoff)
         self.cameras = Cameras(
             self.env.model, self.env.sim.geom_class, image_size, pano_height,
             pano_source=pano_source, keep_fisheye=keep_fisheye,
@@ -107,12 +114,14 @@ class Collector:
 
     def attempt(self, key, setting: str) -> dict:
         """One expert rollout (``run_episode``'s record, with the poses of every frame); the
-        action noise, if any, is drawn from a generator seeded by the reset key."""
-        rng = np.random.default_rng(np.asarray(jax.random.key_data(key), np.uint32))
+        action noise and the expert's standoff offsets, if any, are drawn from generators seeded
+        by the reset key (two streams: a standoff leaves the noise of a key as it was)."""
+        seed = [int(v) for v in np.asarray(jax.random.key_data(key), np.uint32).ravel()]
         return run_episode(
             self.env, self.expert, key, setting=setting, record=True,
             frame_hook=lambda env: (frame_poses(env.data), env.privileged_state()),
-            noise=self.noise, noise_rng=rng,
+            noise=self.noise, noise_rng=np.random.default_rng(seed),
+            expert_rng=np.random.default_rng([*seed, 1]),
         )  # fmt: skip
 
     def episode(self, rollout: dict, setting: str, key) -> Episode:
@@ -169,6 +178,7 @@ def main(argv=None) -> int:
         pano_source=args.pano_source,
         keep_fisheye=args.keep_fisheye,
         noise=noise,
+        standoff=args.standoff,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

@@ -43,6 +43,8 @@ DT = embodiment.CONTROL_DT
 ARM_MOUNT_Y = {arm: robot_mjcf.ARM_MOUNT_POS[arm][1] for arm in embodiment.ARMS}
 # Where (base frame) the experts like to grasp from above: in front of the arm's mount.
 REACH_X = 0.52
+# The largest standoff offset (m): the arm's comfortable reach around REACH_X.
+MAX_STANDOFF = 0.08
 # Per-step cap of an arm joint target change: the embodiment's joint speed limit.
 MAX_JOINT_STEP = embodiment.PIPER_JOINT_VELOCITY_LIMIT * DT
 
@@ -170,14 +172,24 @@ class ArmIK:
 class Expert(abc.ABC):
     """Base class: the motion primitives and the action bookkeeping of a scripted expert."""
 
-    def __init__(self, env: MujocoEnv, ik: ArmIK | None = None):
+    def __init__(self, env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0):
+        if not 0.0 <= standoff <= MAX_STANDOFF:
+            raise ValueError(f"standoff must be in [0, {MAX_STANDOFF}] m, got {standoff}")
         self.env = env
         self.ik = ik or ArmIK()
+        # m: each pick/place drive goal is moved by up to this, forward and sideways in the
+        # base frame (uniform), so that the arm reaches from varied base poses (see stop_for).
+        self.standoff = float(standoff)
         self._plan: Iterator[np.ndarray] | None = None
+        self._rng: np.random.Generator | None = None
 
     # ---- public --------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Start a new script; call after ``env.reset``."""
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """Start a new script; call after ``env.reset``. ``rng`` draws the standoff offsets
+        (required when ``standoff`` > 0)."""
+        if self.standoff > 0 and rng is None:
+            raise ValueError("an expert with a standoff needs an rng at reset")
+        self._rng = rng
         d, idx = self.env.data, self.env.index
         self.q = np.array(d.qpos[idx.arm_qpos], dtype=np.float64)  # arm joint targets [12]
         self.grip = np.zeros(2)  # gripper commands (left, right)
@@ -349,6 +361,23 @@ class Expert(abc.ABC):
             ]
         )
 
+    def stop_for(self, target_xy, yaw: float, arm: str) -> np.ndarray:
+        """The drive goal for working on ``target_xy`` with ``arm``: :meth:`base_goal_for`,
+        moved by a uniform offset of up to ``standoff`` forward and sideways.
+
+        Without it the base stops at the same pose relative to every target and the arm's reach
+        is one motion in every episode (the right arm's joints 1-5 at the grasp vary by
+        0.002-0.011 rad over 60 Move Pen episodes), so a cloned policy whose base stops 2-5 cm
+        off has never seen the arm make up for it. The arm's IK aims at the target from
+        wherever the base stopped, so the offset shows that correction.
+        """
+        goal = self.base_goal_for(target_xy, yaw, arm)
+        if self.standoff > 0:
+            forward, side = self._rng.uniform(-self.standoff, self.standoff, 2)
+            c, s = np.cos(yaw), np.sin(yaw)
+            goal[:2] += [c * forward - s * side, s * forward + c * side]
+        return goal
+
     def finger_dir(self, arm: str, axis_yaw: float, symmetric: int = 2) -> np.ndarray:
         """Finger direction (world xy) among ``axis_yaw + k * 2pi / symmetric`` (the grasp's
         ``symmetric``-fold rotational symmetry) closest to the current one, so that the wrist
@@ -400,14 +429,14 @@ class MovePenExpert(Expert):
         arm = self.arm
         pen = self.body_pos("pen")
         table_yaw = _facing_yaw(pen[:2])
-        yield from self.drive(self.base_goal_for(pen[:2], table_yaw, arm))
+        yield from self.drive(self.stop_for(pen[:2], table_yaw, arm))
         pen = self.body_pos("pen")
         top = pen[2] - move_pen.PEN_HALF[2]
         grasp_z = top + PAD_REACH + TABLE_CLEARANCE
         # Fingers close across the pen: along its local y axis.
         yield from self.pick_topdown(arm, pen, self.body_yaw("pen") + np.pi / 2, grasp_z)
         tray = self.body_pos("pen_holder")
-        yield from self.drive(self.base_goal_for(tray[:2], table_yaw, arm))
+        yield from self.drive(self.stop_for(tray[:2], table_yaw, arm))
         tray = self.body_pos("pen_holder")
         release_z = tray[2] + move_pen.TRAY_FLOOR + 2 * move_pen.PEN_HALF[2] + PAD_REACH + 0.01
         yield from self.place_topdown(arm, tray[:2], self.body_yaw("pen_holder"), release_z)
@@ -426,12 +455,12 @@ class MoveBlockExpert(Expert):
             pos = self.body_pos(block)
             yaw = _facing_yaw(pos[:2])
             arm = "left" if yaw > 0 else "right"
-            yield from self.drive(self.base_goal_for(pos[:2], yaw, arm))
+            yield from self.drive(self.stop_for(pos[:2], yaw, arm))
             pos = self.body_pos(block)
             grasp_z = pos[2] - move_block.BLOCK_HALF + PAD_REACH + TABLE_CLEARANCE
             grasp_z = max(grasp_z, pos[2] + 0.005)
             yield from self.pick_topdown(arm, pos, self.body_yaw(block), grasp_z, symmetric=4)
-            yield from self.drive(self.base_goal_for(slot, 0.0, arm))
+            yield from self.drive(self.stop_for(slot, 0.0, arm))
             release_z = grasp_z + 0.008
             yield from self.place_topdown(arm, slot, 0.0, release_z, symmetric=4)
             yield from self.home_arm(arm)
@@ -538,15 +567,15 @@ EXPERTS: dict[str, type[Expert]] = {
 }
 
 
-def make_expert(env: MujocoEnv, ik: ArmIK | None = None) -> Expert:
-    """The scripted expert of the env's task."""
+def make_expert(env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0) -> Expert:
+    """The scripted expert of the env's task (``standoff``: see :meth:`Expert.stop_for`)."""
     try:
         cls = EXPERTS[env.task.name]
     except KeyError:
         raise KeyError(
             f"no expert for task {env.task.name!r}; experts exist for: {', '.join(EXPERTS)}"
         ) from None
-    return cls(env, ik)
+    return cls(env, ik, standoff)
 
 
 def run_episode(
@@ -559,6 +588,7 @@ def run_episode(
     frame_hook=None,
     noise: ActionNoise | None = None,
     noise_rng: np.random.Generator | None = None,
+    expert_rng: np.random.Generator | None = None,
 ) -> dict:
     """Reset ``env`` from ``key`` (in ``setting``, if given), roll the expert out until success
     or ``max_steps``.
@@ -573,13 +603,14 @@ def run_episode(
     mode's executable twist), not the expert's raw command; with noise, the expert's command
     clipped to the base limits (the mode was chosen for the noisy command, not the expert's).
 
-    With ``noise`` (drawn from ``noise_rng``), the env executes the expert's command plus
+    ``expert_rng`` draws an expert's standoff offsets (:meth:`Expert.stop_for`). With ``noise``
+    (drawn from ``noise_rng``), the env executes the expert's command plus
     noise; "actions" stay the expert's command and, with ``record``, "executed" [t, 17] holds
     the command the env was given (raw: the base part before mode selection, which a replay
     must repeat to select the same modes).
     """
     obs = env.reset(key, setting)
-    expert.reset()
+    expert.reset(expert_rng)
     states, actions, executed, frames, modes, moving = [], [], [], [], [], []
     sigma = noise.sigma() if noise is not None and noise.active else None
     if sigma is not None and noise_rng is None:

@@ -127,6 +127,9 @@ def test_collect_writes_annotated_episodes(tmp_path, capsys):
 
     with pytest.raises(SystemExit):
         collect.main(["--task", "fold_laundry", "--episodes", "1", "--out", str(out)])
+    with pytest.raises(SystemExit):
+        collect.main(args + ["--episodes", "1", "--out", str(out), "--standoff", "0.5"])
+    assert "--standoff must be in [0, 0.08] m, got 0.5" in capsys.readouterr().err
 
 
 def test_expert_sweep_reports_success_and_mode_usage():
@@ -141,3 +144,33 @@ def test_expert_sweep_reports_success_and_mode_usage():
         # The expert spins to face the table, then crabs: both modes carry the base.
         assert row["mode_steps"][1] > 0 and row["mode_steps"][2] > 0
         assert row["switches"][0] >= 1
+
+
+def test_a_standoff_varies_where_the_arm_grasps_from_and_the_expert_still_succeeds():
+    from panovla_jax import embodiment
+    from sim.experts import MAX_STANDOFF
+
+    env = MujocoEnv("move_pen")
+    plain, jittered = make_expert(env, _ik()), make_expert(env, _ik(), standoff=0.05)
+    right = embodiment.ACTION.arm.start + 6 + np.arange(5)  # right joints 1-5
+    grip = embodiment.ACTION.gripper.start + 1
+
+    def grasp_joints(expert, key, rng=None):
+        out = run_episode(env, expert, key, setting="front", record=True, expert_rng=rng)
+        assert out["success"]
+        a = out["actions"]
+        return a[np.nonzero(a[:, grip] > 0.5)[0][0], right]
+
+    keys = [jax.random.key(300 + i) for i in range(3)]
+    base = [grasp_joints(plain, k) for k in keys]
+    varied = [grasp_joints(jittered, k, np.random.default_rng(i)) for i, k in enumerate(keys)]
+    # Without a standoff the reach is nearly one motion; with it, the IK aims from elsewhere.
+    assert np.ptp(np.stack(base), axis=0).max() < 0.05
+    assert max(np.abs(v - b).max() for v, b in zip(varied, base)) > 0.05
+    # The same generator seed gives the same episode.
+    again = grasp_joints(jittered, keys[0], np.random.default_rng(0))
+    np.testing.assert_array_equal(again, varied[0])
+    with pytest.raises(ValueError, match="rng"):
+        run_episode(env, jittered, keys[0])
+    with pytest.raises(ValueError, match="standoff"):
+        make_expert(env, _ik(), standoff=MAX_STANDOFF + 0.01)
