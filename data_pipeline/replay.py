@@ -36,13 +36,24 @@ EXECUTED_ACTION_EXTRA = "executed_action"
 
 def reset_key_data(episode: Episode, where: str = "episode") -> np.ndarray:
     """The recorded simulator reset key data (uint32 [2]) of a simulated episode."""
-    keys = episode.extras.get(RESET_KEY_EXTRA)
+    return _key_of(episode.extras, where, per_frame=True)
+
+
+def first_frame_reset_key(dataset, i: int, where: str = "episode") -> np.ndarray:
+    """:func:`reset_key_data` of episode ``i`` of a :class:`~data_pipeline.Dataset`, read from
+    its first frame alone, images not decoded (picking layouts needs no whole episode)."""
+    start = dataset.episodes[i]["start"]
+    return _key_of(dataset.frame(start, decode_images=False)["extras"], where, per_frame=False)
+
+
+def _key_of(extras: dict, where: str, per_frame: bool) -> np.ndarray:
+    keys = extras.get(RESET_KEY_EXTRA)
     if keys is None:
         raise ValueError(
             f"{where}: no {RESET_KEY_EXTRA!r} extra; only episodes collected by "
             "experiments.collect in this version can be replayed"
         )
-    return np.asarray(keys[0], np.uint32)
+    return np.asarray(keys[0] if per_frame else keys, np.uint32)
 
 
 class ReplayPolicy:

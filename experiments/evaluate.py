@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from data_pipeline import Dataset
 from data_pipeline.manifest import NORM_STATS_NAME
-from data_pipeline.replay import ReplayPolicy, reset_key_data
+from data_pipeline.replay import ReplayPolicy, first_frame_reset_key, reset_key_data
 from data_pipeline.transforms import load_norm_stats
 from experiments import policies
 from sim import metrics
@@ -183,7 +183,7 @@ def dataset_layouts(dataset: str, task: str, settings: list[str], per_setting: i
     for i, e in enumerate(ds.episodes):
         s = e.get("spatial_setting")
         if e["task"] == task and s in layouts and len(layouts[s]) < per_setting:
-            key = reset_key_data(ds.episode(i), f"{dataset} episode {i}")
+            key = first_frame_reset_key(ds, i, f"{dataset} episode {i}")
             layouts[s].append(jax.random.wrap_key_data(key))
     short = {s: len(k) for s, k in layouts.items() if len(k) < per_setting}
     if short:
