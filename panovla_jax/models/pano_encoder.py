@@ -300,6 +300,10 @@ class PanoEncoder(nn.Module):
         return features, aux
 
 
+# How PanoTokenAdapter may pool each grid cell (see its ``pooling``).
+POOLINGS = ("mean", "mean_max")
+
+
 def _pool_bins(n_in: int, n_out: int) -> list[tuple[int, int]]:
     """The [start, end) of each bin of adaptive pooling along one axis, as torch's."""
     return [((i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)) for i in range(n_out)]
@@ -370,10 +374,10 @@ class PanoTokenAdapter(nn.Module):
             rays = jnp.broadcast_to(rays[None], (b, h, w, 3))
             features = jnp.concatenate([features, rays], axis=-1)  # [b, h, w, c + 3]
         pooled = adaptive_avg_pool(features, self.grid)  # [b, gh, gw, c (+ 3)]
+        if self.pooling not in POOLINGS:
+            raise ValueError(f"pooling must be 'mean' or 'mean_max', got {self.pooling!r}")
         if self.pooling == "mean_max":
             pooled = jnp.concatenate([pooled, adaptive_max_pool(features, self.grid)], axis=-1)
-        elif self.pooling != "mean":
-            raise ValueError(f"pooling must be 'mean' or 'mean_max', got {self.pooling!r}")
         tokens = pooled.reshape(pooled.shape[0], -1, pooled.shape[-1]).astype(dtype)
         tokens = nn.Dense(self.hidden or self.width, dtype=dtype, name="mlp_in")(tokens)
         tokens = nn.gelu(tokens)

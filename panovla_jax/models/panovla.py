@@ -124,6 +124,11 @@ class ModelConfig:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
         if self.pano_size[1] != 2 * self.pano_size[0]:
             raise ValueError(f"pano_size must be (H, 2H), got {self.pano_size}")
+        if self.pano_token_pooling not in pano_encoder.POOLINGS:
+            raise ValueError(
+                f"pano_token_pooling must be one of {pano_encoder.POOLINGS}, "
+                f"got {self.pano_token_pooling!r}"
+            )
         if self.pano_aux_dim < 0 or self.pano_aux_weight < 0:
             raise ValueError(
                 f"pano_aux_dim {self.pano_aux_dim} and pano_aux_weight {self.pano_aux_weight} "
@@ -582,8 +587,8 @@ class PanoVLAModel:
         """Euler integration of the flow from noise at t = 1 to actions at t = 0: [b, H, A].
 
         noise_scale multiplies the starting noise (a sampling temperature): 1 samples the
-        learned distribution, 0 integrates from its centre, a deterministic chunk near the
-        conditional mode that trades diversity for precision.
+        learned distribution, 0 integrates from its centre, one deterministic chunk per
+        observation (on Move Pen it did not make policies more precise: RESULTS.md).
         """
         cfg = self.config
         b = observation.batch_size
