@@ -121,15 +121,21 @@ def evaluate_policy(
     backend: str = "mjx",
     pano_source: str = "direct",
     layouts: dict[str, list] | None = None,
+    ensemble: float | None = None,
 ) -> dict:
     """Every trial of every setting of one task, for one policy (``label`` names it in the
     results: its run directory, or ``random:<config>``).
 
     layouts: reset keys per setting to start the trials from instead of fresh ones from
     ``seed`` (twin only; :func:`dataset_layouts`), e.g. a training set's own layouts, which
-    tells fitting from generalisation."""
+    tells fitting from generalisation.
+    ensemble: execute the temporal ensemble of overlapping chunks with this decay rate
+    (``TwinClosedLoop.run_from``; twin only) instead of each chunk's actions in order."""
     if layouts is not None and backend != "twin":
         raise ValueError("layouts from a dataset are evaluated with --backend twin")
+    if ensemble is not None and backend != "twin":
+        raise ValueError("temporal ensembling (--ensemble) is evaluated with --backend twin")
+    twin_kw = {} if ensemble is None else {"ensemble": ensemble}
     cfg = policy.config
     fn = policy_fn_for(policy)
     privileged = bool(policy.metadata.get("privileged_state", False))
@@ -148,11 +154,15 @@ def evaluate_policy(
             video = video_envs if not frames else 0
             if layouts is None:
                 rng = jax.random.fold_in(jax.random.key(seed), b)
-                res = loop.run(fn, rng, steps_per_chunk=steps_per_chunk, video_envs=video)
+                res = loop.run(
+                    fn, rng, steps_per_chunk=steps_per_chunk, video_envs=video, **twin_kw
+                )
             else:
                 keys = layouts[setting][b * loop.num_envs : (b + 1) * loop.num_envs]
                 keys += keys[:1] * (loop.num_envs - len(keys))  # fill the last batch
-                res = loop.run_from(fn, keys, steps_per_chunk=steps_per_chunk, video_envs=video)
+                res = loop.run_from(
+                    fn, keys, steps_per_chunk=steps_per_chunk, video_envs=video, **twin_kw
+                )
             frames = frames or res.frames
             setting_stages.append(res.stages)
             timing["policy_s"] += res.policy_s
@@ -375,12 +385,14 @@ def run(args) -> list[dict]:
                 backend=backend,
                 pano_source=args.pano_source,
                 layouts=layouts,
+                ensemble=args.ensemble,
             )
             r["wall_s"] = time.time() - t0
             r["protocol"] = protocol_name(args)
             if layouts is not None:
                 r["layouts_from"] = str(args.layouts_from)
             r["sampler"] = {"num_steps": policy.num_steps, "noise_scale": policy.noise_scale}
+            r["execution"] = {"steps_per_chunk": args.steps_per_chunk, "ensemble": args.ensemble}
             t = r["timing"]
             busy = t["policy_s"] + t["sim_s"] + t["render_s"]
             t["env_steps_per_s"] = t["env_steps"] / max(busy, 1e-9)
@@ -412,7 +424,12 @@ def main(argv=None) -> int:
     )  # fmt: skip
     p.add_argument("--setting", nargs="*", help="spatial settings (default: all of the task)")
     p.add_argument("--envs", type=int, default=16, help="parallel envs per batch")
-    p.add_argument("--steps-per-chunk", type=int, default=8)
+    p.add_argument("--steps-per-chunk", type=int, default=8, help="control steps per query")
+    p.add_argument(
+        "--ensemble", type=float, default=None, metavar="DECAY",
+        help="execute the temporal ensemble of the overlapping chunks (ACT), weights "
+        "exp(-DECAY * i) from the oldest; twin backend",
+    )  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None, help="episode length (task default)")
     p.add_argument("--num-steps", type=int, default=10, help="flow steps per chunk")
     p.add_argument(
@@ -442,6 +459,8 @@ def main(argv=None) -> int:
         p.error("overrides apply to --config only")
     if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
         p.error(f"--noise-scale must be finite and >= 0, got {args.noise_scale}")
+    if args.ensemble is not None and not (math.isfinite(args.ensemble) and args.ensemble >= 0):
+        p.error(f"--ensemble must be finite and >= 0, got {args.ensemble}")
     if args.layouts_from and args.replay:
         p.error("--layouts-from is for policies; --replay already uses its dataset's layouts")
     for ckpt in list(args.checkpoint or ()) + ([args.replay] if args.replay else []):

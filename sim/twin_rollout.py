@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from panovla_jax import embodiment
+from panovla_jax.chunk_ensemble import TemporalEnsemble
 from sim.cameras import FramePoses, frame_poses
 from sim.env import MujocoEnv, env_keys, make_renderer
 from sim.rollout import PolicyFn, RolloutResult, policy_observation, video_frame
@@ -78,11 +79,12 @@ class TwinClosedLoop:
         steps_per_chunk: int = 8,
         max_steps: int | None = None,
         video_envs: int = 0,
+        ensemble: float | None = None,
     ) -> RolloutResult:
         """One episode per env from ``rng`` (env i from ``env_keys(rng, n)[i]``)."""
         return self.run_from(
             policy_fn, env_keys(rng, self.num_envs), steps_per_chunk=steps_per_chunk,
-            max_steps=max_steps, video_envs=video_envs,
+            max_steps=max_steps, video_envs=video_envs, ensemble=ensemble,
         )  # fmt: skip
 
     def run_from(
@@ -94,9 +96,14 @@ class TwinClosedLoop:
         steps_per_chunk: int = 8,
         max_steps: int | None = None,
         video_envs: int = 0,
+        ensemble: float | None = None,
     ) -> RolloutResult:
         """One episode per env from explicit reset keys [n] (and spatial settings, default the
-        envs' own); done envs keep their latched stages and stop stepping."""
+        envs' own); done envs keep their latched stages and stop stepping.
+
+        The policy is queried every ``steps_per_chunk`` steps. ``ensemble`` None executes each
+        chunk's first actions in order; a decay rate executes every step's temporal ensemble
+        of the live chunks (:class:`~panovla_jax.chunk_ensemble.TemporalEnsemble`)."""
         if len(keys) != self.num_envs:
             raise ValueError(f"{len(keys)} reset keys for {self.num_envs} envs")
         max_steps = self.max_steps if max_steps is None else min(max_steps, self.max_steps)
@@ -104,6 +111,7 @@ class TwinClosedLoop:
             env.reset(keys[i], None if settings is None else settings[i])
         frames: list[np.ndarray] = []
         policy_s = sim_s = render_s = 0.0
+        ens = None if ensemble is None else TemporalEnsemble(ensemble)
         t = 0
         while t < max_steps and not all(e.done for e in self.envs):
             t0 = time.perf_counter()
@@ -120,11 +128,16 @@ class TwinClosedLoop:
                 )
             t0 = time.perf_counter()
             steps = min(steps_per_chunk, chunk.shape[1], max_steps - t)
+            if ens is not None:
+                ens.add(t, chunk)
+                actions = np.stack([ens.action(t + j) for j in range(steps)], 1)  # [n, s, 17]
+            else:
+                actions = chunk[:, :steps]
             for i, env in enumerate(self.envs):
                 for j in range(steps):
                     if env.done:
                         break
-                    env.step(chunk[i, j])
+                    env.step(actions[i, j])
             t += steps
             sim_s += time.perf_counter() - t0
         stage_steps = np.stack([e.stage_frames for e in self.envs])

@@ -145,3 +145,40 @@ def test_trials_start_from_a_datasets_recorded_layouts(expert_data, tiny_run, tm
     err = capsys.readouterr().err
     have = sum(e["spatial_setting"] == setting for e in ds.episodes)
     assert "layouts wanted per setting" in err and f"{setting}: {have}" in err
+
+
+def test_the_twin_executes_the_temporal_ensemble_of_overlapping_chunks(monkeypatch):
+    from panovla_jax import embodiment
+    from sim.twin_rollout import TwinClosedLoop
+
+    loop = TwinClosedLoop("move_pen", num_envs=1, max_steps=6, image_size=8, pano_height=8)
+    executed = []
+    env = loop.envs[0]
+    step = env.step
+    monkeypatch.setattr(env, "step", lambda a: (executed.append(np.array(a)), step(a))[1])
+    queries = []
+
+    def policy_fn(obs):  # query q commands v_x = 0.1 q for all 4 steps of its chunk
+        chunk = np.zeros((1, 4, embodiment.ACTION_DIM), np.float32)
+        chunk[..., embodiment.ACTION.arm] = obs["state"][0, embodiment.STATE.arm]
+        chunk[..., embodiment.ACTION.base.start] = 0.1 * len(queries)
+        queries.append(len(queries))
+        return chunk
+
+    loop.run(policy_fn, jax.random.key(0), steps_per_chunk=2, ensemble=0.0)
+    vx = [a[embodiment.ACTION.base.start] for a in executed]
+    # Queries at steps 0, 2, 4; from step 2 on two chunks are live: the mean of their commands.
+    assert len(queries) == 3
+    assert np.allclose(vx, [0.0, 0.0, 0.05, 0.05, 0.15, 0.15], atol=1e-6)
+    executed.clear(), queries.clear()
+    loop.run(policy_fn, jax.random.key(0), steps_per_chunk=2)  # no ensemble: chunks in order
+    vx = [a[embodiment.ACTION.base.start] for a in executed]
+    assert np.allclose(vx, [0.0, 0.0, 0.1, 0.1, 0.2, 0.2], atol=1e-6)
+
+
+def test_ensembling_is_refused_where_it_is_not_implemented(tiny_run, tmp_path, capsys):
+    argv = ["--checkpoint", str(tiny_run), "--task", "move_pen", "--out", str(tmp_path / "o")]
+    assert evaluate.main([*argv, "--backend", "mjx", "--ensemble", "0.01"]) == 2
+    assert "--ensemble" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main([*argv, "--ensemble", "-1"])
