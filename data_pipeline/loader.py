@@ -252,6 +252,7 @@ def make_loader(
     early_frames: int = 0,
     early_repeat: int = 1,
     pano_target: bool = False,
+    hidden_state: tuple[str, ...] = (),
 ) -> Loader:
     """Batches of one JAX process's shard of a dataset (see the module docstring).
 
@@ -265,6 +266,7 @@ def make_loader(
     early_frames/early_repeat: each episode's first early_frames frames appear early_repeat
     times per epoch (`RepeatEarlyFrames`; 0 / 1: every frame once). pano_target adds
     batch["pano_target"] = the same extra [B, p] (ModelConfig.pano_aux_dim's target).
+    hidden_state: state dim names the model never sees (InputTransform.hidden_state).
     """
     root = Path(dataset_root)
     if batch_size < 1:
@@ -290,6 +292,7 @@ def make_loader(
         model_action_dim=model_action_dim,
         tokenizer=tokenizer,
         augment=AugmentConfig() if augment else None,
+        hidden_state=tuple(hidden_state),
     )
     source = FrameSource(
         root,
@@ -436,5 +439,6 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         early_frames=getattr(data, "early_frames", 0),
         early_repeat=getattr(data, "early_repeat", 1),
         pano_target=aux_dim > 0,
+        hidden_state=tuple(getattr(data, "hidden_state", ())),
     )
     return loader, norm_stats

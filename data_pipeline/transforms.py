@@ -295,8 +295,17 @@ class InputTransform:
     model_action_dim: int = 32  # D: state and actions are zero-padded to this
     tokenizer: Tokenizer | None = None  # None: no tokenized_prompt in the output
     augment: AugmentConfig | None = None  # None: no augmentation (evaluation, serving)
+    # State dims (embodiment.STATE names) the model never sees: held at the normalised 0 in the
+    # prompt and the continuous state alike. The relative actions still use the true state.
+    hidden_state: tuple[str, ...] = ()
 
     def __post_init__(self):
+        unknown = [n for n in self.hidden_state if n not in embodiment.STATE.names]
+        if unknown:
+            raise ValueError(
+                f"hidden_state: {unknown} are not state dims; the names are "
+                f"{list(embodiment.STATE.names)}"
+            )
         h, w = self.pano_size
         if w != 2 * h:
             raise ValueError(f"pano_size must be (H, 2H) for an ERP image, got {self.pano_size}")
@@ -313,6 +322,9 @@ class InputTransform:
             raise ValueError("augmentation needs an rng")
         state = np.asarray(raw["state"], np.float32)
         state_norm = quantile_normalize(state, self.norm_stats["state"])  # [d]
+        if self.hidden_state:
+            state_norm = state_norm.copy()
+            state_norm[[embodiment.STATE.names.index(n) for n in self.hidden_state]] = 0.0
 
         images, masks = {}, {}
         for cam in embodiment.LOCAL_CAMERAS:

@@ -206,9 +206,13 @@ class ServingInputTransform:
 
 
 def build_transforms(
-    norm_stats: dict[str, NormStats], model: ModelConfig, tokenizer_path: str | Path
+    norm_stats: dict[str, NormStats],
+    model: ModelConfig,
+    tokenizer_path: str | Path,
+    hidden_state: tuple[str, ...] = (),
 ) -> tuple[ServingInputTransform, OutputTransform]:
-    """The serving transforms: training's InputTransform without augmentation, OutputTransform."""
+    """The serving transforms: training's InputTransform without augmentation, OutputTransform.
+    hidden_state: the run's data.hidden_state (state dims the model was trained without)."""
     path = Path(tokenizer_path)
     if not path.is_file():
         raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
@@ -228,6 +232,7 @@ def build_transforms(
             path, model.max_token_len, strict=prompts_can_fit(probe, model.max_token_len)
         ),
         augment=None,
+        hidden_state=tuple(hidden_state),
     )
     return ServingInputTransform(transform), OutputTransform(norm_stats)
 
@@ -260,9 +265,9 @@ def make_transforms_factory(
         tok, tok_source = resolve_tokenizer(cfg, tokenizer, run_dir)
         sources.update(
             norm_stats=stats_source, tokenizer=tok_source, name=cfg.name,
-            privileged_state=cfg.data.privileged_state,
+            privileged_state=cfg.data.privileged_state, hidden_state=cfg.data.hidden_state,
         )  # fmt: skip
-        input_t, output_t = build_transforms(stats, model, tok)
+        input_t, output_t = build_transforms(stats, model, tok, cfg.data.hidden_state)
         sources["prompts_truncated"] = not input_t.transform.tokenizer.strict
         return input_t, output_t
 
@@ -295,6 +300,7 @@ def load_policy(
         tokenizer_source=factory.sources["tokenizer"],
         # A diagnostic policy that reads the simulator's object positions ("privileged").
         privileged_state=factory.sources["privileged_state"],
+        hidden_state=list(factory.sources["hidden_state"]),
         # True only for a model too short for any prompt with its state (see prompts_can_fit).
         prompts_truncated=factory.sources["prompts_truncated"],
     )

@@ -154,6 +154,37 @@ def test_input_transform_builds_model_sample_and_output_transform_inverts_it():
     assert np.array_equal(served["observation"]["state"], obs["state"])
 
 
+def test_hidden_state_dims_never_reach_the_model_but_the_actions_stay_true():
+    rng = np.random.default_rng(6)
+    stats = _stats(rng)
+    prompts = []
+
+    def tokenizer(text, state_norm):
+        prompts.append(np.array(state_norm))
+        return np.zeros(4, np.int32), np.ones(4, bool)
+
+    hidden = ("base_x", "base_y", "base_theta")
+    tf = InputTransform(norm_stats=stats, image_size=(16, 16), pano_size=(8, 16),
+                        tokenizer=tokenizer, hidden_state=hidden)  # fmt: skip
+    raw = _raw(rng)
+    moved = dict(raw, state=raw["state"].copy())
+    moved["state"][embodiment.STATE.base] += np.array([0.7, -0.4, 0.3], np.float32)
+    a, b = tf(raw), tf(moved)
+    # The odometry is invisible to the model: the same state vector and the same prompt.
+    assert np.array_equal(a["observation"]["state"], b["observation"]["state"])
+    assert (a["observation"]["state"][embodiment.STATE.base] == 0).all()
+    assert np.array_equal(prompts[0], prompts[1])
+    # The visible dims are as without hiding, and the actions are converted with the true state.
+    plain = InputTransform(norm_stats=stats, image_size=(16, 16), pano_size=(8, 16))(raw)
+    arm = embodiment.STATE.arm
+    assert np.array_equal(a["observation"]["state"][arm], plain["observation"]["state"][arm])
+    assert np.array_equal(a["actions"], plain["actions"])
+    back = OutputTransform(stats)(a["actions"], raw["state"])
+    assert np.allclose(back, raw["actions"], atol=1e-4)
+    with pytest.raises(ValueError, match="'odometry'.*not state dims"):
+        InputTransform(norm_stats=stats, hidden_state=("odometry",))
+
+
 def test_augmented_transform_leaves_geometry_of_wrist_and_pano_alone():
     rng = np.random.default_rng(4)
     stats = _stats(rng)

@@ -33,6 +33,10 @@ class DataConfig:
     # Object positions (sim extra "privileged_state") in the state's padding dims: the
     # learning diagnostic; needs model.state_token to be read.
     privileged_state: bool = False
+    # State dims (embodiment.STATE names, e.g. base_x,base_y,base_theta) the policy never sees,
+    # in training and serving alike: the test of whether the odometry lets a policy follow the
+    # episode's clock instead of the target (experiments/RESULTS.md).
+    hidden_state: tuple[str, ...] = ()
     # Each episode's first `early_frames` frames appear `early_repeat` times per epoch (the
     # first decision, e.g. Move Pen's turn, is a few frames of each episode; 0 / 1: uniform).
     early_frames: int = 0
