@@ -428,7 +428,7 @@ def main(argv=None) -> int:
     p.add_argument(
         "--ensemble", type=float, default=None, metavar="DECAY",
         help="execute the temporal ensemble of the overlapping chunks (ACT), weights "
-        "exp(-DECAY * i) from the oldest; twin backend",
+        "exp(-DECAY * i) from the oldest (> 0: the oldest weigh most; < 0: the newest); twin",
     )  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None, help="episode length (task default)")
     p.add_argument("--num-steps", type=int, default=10, help="flow steps per chunk")
@@ -459,8 +459,8 @@ def main(argv=None) -> int:
         p.error("overrides apply to --config only")
     if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
         p.error(f"--noise-scale must be finite and >= 0, got {args.noise_scale}")
-    if args.ensemble is not None and not (math.isfinite(args.ensemble) and args.ensemble >= 0):
-        p.error(f"--ensemble must be finite and >= 0, got {args.ensemble}")
+    if args.ensemble is not None and not math.isfinite(args.ensemble):
+        p.error(f"--ensemble must be finite, got {args.ensemble}")
     if args.layouts_from and args.replay:
         p.error("--layouts-from is for policies; --replay already uses its dataset's layouts")
     for ckpt in list(args.checkpoint or ()) + ([args.replay] if args.replay else []):

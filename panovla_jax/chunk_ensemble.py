@@ -3,9 +3,12 @@
 A policy queried every k control steps returns chunks of H > k actions, so several chunks
 predict each step. Executing one chunk's actions in order (openpi's ActionChunkBroker) switches
 abruptly between independently sampled chunks; a step's ensembled action is instead the weighted
-mean of every live prediction for it, the oldest weighted most: w_i = exp(-decay * i), i = 0 for
-the chunk queried first. Gripper dims come out as weighted votes in [0, 1] and are rounded where
-the action is clipped (``embodiment.clip_action``), as any other command is.
+mean of every live prediction for it: w_i = exp(-decay * i), i = 0 for the chunk queried first.
+A positive decay weights the oldest most (ACT's choice, 0.01: nearly the plain mean); a
+negative one the newest, which follows new observations sooner but averages fewer samples
+(for the privileged Move Pen policies it did worse: experiments/RESULTS.md).
+Gripper dims come out as weighted votes in [0, 1] and are rounded where the action is clipped
+(``embodiment.clip_action``), as any other command is.
 
 Shapes: n envs, H chunk length, d action dims.
 """
@@ -19,8 +22,8 @@ class TemporalEnsemble:
     """Chunks of n envs queried at control steps t0; :meth:`action` at step t ≥ the first t0."""
 
     def __init__(self, decay: float):
-        if not (np.isfinite(decay) and decay >= 0):
-            raise ValueError(f"ensemble decay must be finite and >= 0, got {decay}")
+        if not np.isfinite(decay):
+            raise ValueError(f"ensemble decay must be finite, got {decay}")
         self.decay = float(decay)
         self._chunks: list[tuple[int, np.ndarray]] = []  # (t0, [n, H, d]), oldest first
 

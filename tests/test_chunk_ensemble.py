@@ -34,6 +34,11 @@ def test_overlapping_chunks_are_averaged_oldest_first():
     flat.add(0, _chunk(1.0))
     flat.add(0, _chunk(0.0))
     assert np.allclose(flat.action(2), 0.5)
+    # A negative decay weights the newest most.
+    newest = TemporalEnsemble(-np.log(3.0))  # weights 1, 3 from the oldest
+    newest.add(0, _chunk(0.0))
+    newest.add(1, _chunk(4.0))
+    assert np.allclose(newest.action(1), 3.0)
 
 
 def test_a_step_no_chunk_covers_and_bad_chunks_are_refused():
@@ -49,4 +54,4 @@ def test_a_step_no_chunk_covers_and_bad_chunks_are_refused():
     with pytest.raises(ValueError, match="shape"):
         ens.add(7, _chunk(1.0, n=3))
     with pytest.raises(ValueError, match="decay"):
-        TemporalEnsemble(-1.0)
+        TemporalEnsemble(float("nan"))

@@ -181,4 +181,4 @@ def test_ensembling_is_refused_where_it_is_not_implemented(tiny_run, tmp_path, c
     assert evaluate.main([*argv, "--backend", "mjx", "--ensemble", "0.01"]) == 2
     assert "--ensemble" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        evaluate.main([*argv, "--ensemble", "-1"])
+        evaluate.main([*argv, "--ensemble", "nan"])
