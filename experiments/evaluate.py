@@ -31,7 +31,6 @@ paper's Wipe Table figure) and `rollouts_<task>.mp4` (panorama and local views s
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import math
 import sys
@@ -48,33 +47,11 @@ from data_pipeline.replay import ReplayPolicy, first_frame_reset_key, reset_key_
 from data_pipeline.transforms import load_norm_stats
 from experiments import policies
 from sim import metrics
-from sim.env import Env
+from sim.closed_loops import closed_loop, policy_fn_for
 from sim.render import PANO_SOURCES
-from sim.rollout import ClosedLoop
 from sim.tasks import get_task
-from sim.twin_rollout import TwinClosedLoop
 
 BACKENDS = ("auto", "mjx", "twin")
-
-
-def policy_fn_for(policy):
-    """The rollout's policy_fn over the Policy's batched raw-observation interface."""
-
-    def fn(obs: dict) -> np.ndarray:
-        n = obs["state"].shape[0]
-        raws = [
-            {
-                "images": {c: v[i] for c, v in obs["images"].items()},
-                "pano": obs["pano"][i],
-                "state": obs["state"][i],
-                "prompt": obs["prompt"][i],
-                **({"privileged": obs["privileged"][i]} if "privileged" in obs else {}),
-            }
-            for i in range(n)
-        ]
-        return policy.infer_batch(raws)["actions"]
-
-    return fn
 
 
 def resolve_backend(backend: str) -> str:
@@ -84,25 +61,6 @@ def resolve_backend(backend: str) -> str:
     if backend == "auto":
         return "twin" if jax.default_backend() == "cpu" else "mjx"
     return backend
-
-
-@functools.lru_cache(maxsize=16)
-def closed_loop(task: str, num_envs: int, setting: str | None, max_steps: int | None,
-                image_size: int, pano_height: int, backend: str = "mjx",
-                privileged: bool = False,
-                pano_source: str = "direct") -> ClosedLoop | TwinClosedLoop:  # fmt: skip
-    """One env batch per task, setting, size and backend: a sweep builds (and for MJX compiles)
-    the simulator once for all the checkpoints it evaluates, not once per checkpoint."""
-    if backend == "twin":
-        return TwinClosedLoop(
-            task, num_envs=num_envs, setting=setting, max_steps=max_steps,
-            image_size=image_size, pano_height=pano_height, privileged=privileged,
-            pano_source=pano_source,
-        )  # fmt: skip
-    if privileged:
-        raise ValueError("a privileged-state policy is evaluated with --backend twin")
-    env = Env(task, num_envs=num_envs, setting=setting, max_steps=max_steps)
-    return ClosedLoop(env, image_size=image_size, pano_height=pano_height, pano_source=pano_source)
 
 
 def evaluate_policy(

@@ -13,6 +13,7 @@ Shapes: n envs, k stages, H chunk length.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -80,11 +81,12 @@ class TwinClosedLoop:
         max_steps: int | None = None,
         video_envs: int = 0,
         ensemble: float | None = None,
+        on_step: Callable[[int, MujocoEnv], None] | None = None,
     ) -> RolloutResult:
         """One episode per env from ``rng`` (env i from ``env_keys(rng, n)[i]``)."""
         return self.run_from(
             policy_fn, env_keys(rng, self.num_envs), steps_per_chunk=steps_per_chunk,
-            max_steps=max_steps, video_envs=video_envs, ensemble=ensemble,
+            max_steps=max_steps, video_envs=video_envs, ensemble=ensemble, on_step=on_step,
         )  # fmt: skip
 
     def run_from(
@@ -97,9 +99,11 @@ class TwinClosedLoop:
         max_steps: int | None = None,
         video_envs: int = 0,
         ensemble: float | None = None,
+        on_step: Callable[[int, MujocoEnv], None] | None = None,
     ) -> RolloutResult:
         """One episode per env from explicit reset keys [n] (and spatial settings, default the
-        envs' own); done envs keep their latched stages and stop stepping.
+        envs' own); done envs keep their latched stages and stop stepping. ``on_step(i, env)``
+        is called after every control step of env i (measurements, e.g. ``sim.grasp_probe``).
 
         The policy is queried every ``steps_per_chunk`` steps. ``ensemble`` None executes each
         chunk's first actions in order; a decay rate executes every step's temporal ensemble
@@ -138,6 +142,8 @@ class TwinClosedLoop:
                     if env.done:
                         break
                     env.step(actions[i, j])
+                    if on_step is not None:
+                        on_step(i, env)
             t += steps
             sim_s += time.perf_counter() - t0
         stage_steps = np.stack([e.stage_frames for e in self.envs])

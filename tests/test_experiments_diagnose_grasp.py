@@ -1,0 +1,64 @@
+"""`experiments.diagnose_grasp`: the policy and the expert replay from the same recorded
+layouts, the gripper's approach measured step by step."""
+
+import json
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import serving_support as support  # noqa: E402
+
+from data_pipeline import stats  # noqa: E402
+from experiments import collect, diagnose_grasp  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("diag")
+    data = root / "data"
+    argv = ["--task", "move_pen", "--episodes", "3", "--out", str(data), "--image-size", "8",
+            "--pano-height", "8"]  # fmt: skip
+    assert collect.main(argv) == 0
+    assert stats.main([str(data)]) == 0
+    cfg = support.train_config(tokenizer=support.make_tokenizer(root))
+    run = support.write_checkpoint(
+        root / "run", cfg, support.random_params(cfg.model), support.norm_stats()
+    )
+    return data, run
+
+
+@pytest.mark.timeout(400)
+def test_the_expert_replay_grasps_where_it_was_recorded(setup, tmp_path, capsys):
+    data, run = setup
+    out = tmp_path / "d"
+    argv = ["--checkpoint", str(run), "--layouts-from", str(data), "--task", "move_pen",
+            "--per-setting", "1", "--out", str(out)]  # fmt: skip
+    assert diagnose_grasp.main(argv) == 0
+    result = json.loads((out / "diagnose.json").read_text())
+    assert result["body"] == "pen" and result["grasp_stage"] == "grasp_pen"
+    assert sorted(t["setting"] for t in result["trials"]) == ["front", "left", "right"]
+    for t in result["trials"]:
+        e = t["expert"]
+        # The expert's recorded actions, replayed, grasp: the stage is credited, the gripper
+        # closes within a few centimetres of the pen, with the pen ahead of the right arm.
+        assert e["stages"][1] == 1 and e["close_step"] > 0
+        assert e["close_dist"] < 0.04 and e["min_dist_xy"] < 0.01
+        x, y = e["close_body_in_base"]
+        assert 0.45 < x < 0.6 and -0.25 < y < -0.05
+        assert set(t["policy"]) >= {"stages", "min_dist", "close_step", "close_body_in_base"}
+    assert (out / "grasp_probe.png").stat().st_size > 0
+    assert "| grasp_pen |" in capsys.readouterr().out
+
+
+def test_bad_input_is_one_line(setup, tmp_path, capsys):
+    data, run = setup
+    base = ["--checkpoint", str(run), "--layouts-from", str(data), "--task", "move_pen",
+            "--out", str(tmp_path / "d")]  # fmt: skip
+    assert diagnose_grasp.main([*base, "--body", "nope", "--per-setting", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "'nope'" in err and "pen_holder" in err
+    assert diagnose_grasp.main([*base, "--per-setting", "2"]) == 2
+    assert "2 move_pen episodes wanted per setting" in capsys.readouterr().err
+    assert not (tmp_path / "d" / "diagnose.json").exists()
