@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 
 import numpy as np
@@ -148,6 +149,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     p.add_argument("--steps-per-chunk", type=int, default=8, help="actions executed per chunk")
     p.add_argument(
+        "--ensemble", type=float, default=None, metavar="DECAY",
+        help="execute the temporal ensemble of the overlapping chunks (ACT; as evaluate's)",
+    )  # fmt: skip
+    p.add_argument(
         "--max-steps",
         type=int,
         default=None,
@@ -196,6 +201,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--server is required (except for --robot CONFIG --check)")
     if args.steps_per_chunk < 1:
         p.error("--steps-per-chunk must be >= 1")
+    if args.ensemble is not None and not math.isfinite(args.ensemble):
+        p.error(f"--ensemble must be finite, got {args.ensemble}")
     if args.max_steps is not None and args.max_steps < 1:
         p.error("--max-steps must be >= 1")
     if args.request_timeout is not None and not args.request_timeout > 0:
@@ -298,7 +305,7 @@ def _run(args, client, client_name: str) -> int:
     pano_height = None if args.robot else args.pano_height or int(meta["pano_size"][0])
 
     report: dict = {"client": client_name, "server": args.server,
-                    "steps_per_chunk": args.steps_per_chunk}  # fmt: skip
+                    "steps_per_chunk": args.steps_per_chunk, "ensemble": args.ensemble}  # fmt: skip
     robot = None
     if args.sim:
         adapter = SimAdapter(
@@ -340,6 +347,7 @@ def _run(args, client, client_name: str) -> int:
         realtime=not args.no_realtime,
         request_timeout_s=args.request_timeout,
         give_up_s=args.give_up,
+        ensemble=args.ensemble,
     )
 
     def connect():

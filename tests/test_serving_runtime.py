@@ -218,3 +218,30 @@ def test_ctrl_c_in_the_loop_still_stops_the_robot(server):
     with pytest.raises(KeyboardInterrupt):
         _run(server, robot, _config(), interrupt)
     assert robot.calls[-2][1] == "stop" and robot.calls[-1][1] == "hold"
+
+
+def test_an_ensembled_run_executes_the_mean_of_the_live_chunks(server):
+    robot = Recorder()
+    out = _run(server, robot, _config(max_steps=12, steps_per_chunk=4, ensemble=0.0), lambda: None)
+    assert out.status == runtime.COMPLETED and out.chunks == 3  # requests at steps 0, 4, 8
+    a = {t: act for t, (_, act) in enumerate(robot.applied())}
+    # Request n's chunk (10 actions) has a[0] = 0.01 n and a[1] = 0.1 * index.
+    assert a[2][0] == pytest.approx(0.01) and a[2][1] == pytest.approx(0.2)
+    assert a[5][0] == pytest.approx(0.015) and a[5][1] == pytest.approx(0.3)  # chunks 1, 2
+    assert a[9][0] == pytest.approx(0.02) and a[9][1] == pytest.approx(0.5)  # chunks 1, 2, 3
+    assert a[10][0] == pytest.approx(0.025) and a[10][1] == pytest.approx(0.4)  # 1 has ended
+    assert robot.calls[-2][1] == "stop" and robot.calls[-1][1] == "hold"
+
+
+def test_an_ensembled_run_resumes_on_the_fresh_chunk_alone(server):
+    robot = Recorder()
+
+    def fail_for_a_while():
+        server.flag.touch()
+        threading.Timer(0.6, server.flag.unlink).start()
+
+    cfg = _config(give_up_s=20.0, steps_per_chunk=4, ensemble=0.0)
+    out = _run(server, robot, cfg, fail_for_a_while)
+    assert out.status == runtime.RECOVERED and out.steps == 48
+    # After the stop the first action is index 0 of a new request, not a mean with old plans.
+    _assert_resumed_on_fresh_chunks(robot)

@@ -17,6 +17,10 @@ from a successful reply, never on what was left of the old one. When no chunk ha
 ``give_up_s`` the episode ends as a fault. Whatever ends the loop (normal end, fault, an
 exception, Ctrl-C), the robot is stopped and held last.
 
+With ``ensemble`` set, each step executes the temporal ensemble of the live chunks
+(:class:`~panovla_jax.chunk_ensemble.TemporalEnsemble`, ACT's rule) instead of the current
+chunk's next action; a fault forgets every chunk, so the robot resumes on the fresh one alone.
+
 The returned :class:`Outcome` tells a fault from a normal end (:attr:`Outcome.exit_code`).
 """
 
@@ -33,6 +37,7 @@ import numpy as np
 import websockets
 
 from panovla_jax import embodiment
+from panovla_jax.chunk_ensemble import TemporalEnsemble
 from panovla_jax.serving.client import RequestTimeout, ServerError
 
 log = logging.getLogger(__name__)
@@ -60,6 +65,9 @@ class RuntimeConfig:
     backoff_s: float = 0.2  # first wait before a retry
     backoff_max_s: float = 2.0  # the wait doubles per failed retry up to this
     give_up_s: float = 30.0  # a fault lasting this long without a fresh chunk ends the episode
+    # Decay of the temporal ensemble of overlapping chunks (chunk_ensemble); None: each chunk's
+    # actions in order, openpi's broker.
+    ensemble: float | None = None
 
     def __post_init__(self):
         if self.steps_per_chunk < 1:
@@ -221,6 +229,7 @@ def run_episode(
     backoff = config.backoff_s
     chunk: np.ndarray | None = None
     index = 0
+    ensemble = None if config.ensemble is None else TemporalEnsemble(config.ensemble)
 
     def safe_stop(why: str | None) -> None:
         adapter.stop()
@@ -257,6 +266,8 @@ def run_episode(
                         _close(client)
                         client = None
                     now = clock()
+                    if ensemble is not None:
+                        ensemble.reset()  # resume on the fresh chunk, not on old plans
                     if fault_since is None:
                         fault_since = now
                         safe_stop(message)
@@ -282,7 +293,9 @@ def run_episode(
                 chunk, index = new_chunk, 0
                 horizon = horizon or chunk.shape[0]
                 out.chunks += 1
-            adapter.apply(chunk[index])
+                if ensemble is not None:
+                    ensemble.add(out.steps, chunk[None])
+            adapter.apply(chunk[index] if ensemble is None else ensemble.action(out.steps)[0])
             index += 1
             if index >= config.steps_per_chunk:
                 chunk = None
