@@ -46,6 +46,26 @@ def first_frame_reset_key(dataset, i: int, where: str = "episode") -> np.ndarray
     return _key_of(dataset.frame(start, decode_images=False)["extras"], where, per_frame=False)
 
 
+def episodes_by_setting(
+    dataset, task: str, settings, per_setting: int, noun: str = "episodes"
+) -> dict[str, list[int]]:
+    """The first ``per_setting`` episode indices of ``task`` in each spatial setting of a
+    :class:`~data_pipeline.Dataset`: {setting: [i]}. Raises ValueError naming the settings
+    with fewer (``noun``: what the caller calls them in that message)."""
+    picked: dict[str, list[int]] = {s: [] for s in settings}
+    for i, e in enumerate(dataset.episodes):
+        s = e.get("spatial_setting")
+        if e["task"] == task and s in picked and len(picked[s]) < per_setting:
+            picked[s].append(i)
+    short = {s: len(v) for s, v in picked.items() if len(v) < per_setting}
+    if short:
+        raise ValueError(
+            f"{dataset.root}: {per_setting} {task} {noun} wanted per setting, found "
+            + ", ".join(f"{s}: {n}" for s, n in short.items())
+        )
+    return picked
+
+
 def _key_of(extras: dict, where: str, per_frame: bool) -> np.ndarray:
     keys = extras.get(RESET_KEY_EXTRA)
     if keys is None:

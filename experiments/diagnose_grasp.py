@@ -22,28 +22,13 @@ import numpy as np
 
 from data_pipeline import Dataset
 from data_pipeline.manifest import NORM_STATS_NAME
-from data_pipeline.replay import ReplayPolicy, reset_key_data
+from data_pipeline.replay import ReplayPolicy, episodes_by_setting, reset_key_data
 from data_pipeline.transforms import load_norm_stats
 from experiments import policies
 from sim.closed_loops import closed_loop, policy_fn_for
 from sim.grasp_probe import GraspProbe
+from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
-
-
-def pick_episodes(ds: Dataset, task: str, per_setting: int) -> list[int]:
-    """The first ``per_setting`` episodes of each spatial setting of ``task``, by setting."""
-    by_setting: dict[str, list[int]] = {s: [] for s in get_task(task).settings}
-    for i, e in enumerate(ds.episodes):
-        s = e.get("spatial_setting")
-        if e["task"] == task and s in by_setting and len(by_setting[s]) < per_setting:
-            by_setting[s].append(i)
-    short = {s: len(v) for s, v in by_setting.items() if len(v) < per_setting}
-    if short:
-        raise ValueError(
-            f"{ds.root}: {per_setting} {task} episodes wanted per setting, found "
-            + ", ".join(f"{s}: {n}" for s, n in short.items())
-        )
-    return [i for v in by_setting.values() for i in v]
 
 
 def grasp_stage(task: str) -> int:
@@ -57,7 +42,8 @@ def grasp_stage(task: str) -> int:
 
 def run(args) -> dict:
     ds = Dataset(args.layouts_from)
-    picked = pick_episodes(ds, args.task, args.per_setting)
+    by_setting = episodes_by_setting(ds, args.task, get_task(args.task).settings, args.per_setting)
+    picked = [i for idx in by_setting.values() for i in idx]
     episodes = [ds.episode(i) for i in picked]
     where = [f"{args.layouts_from} episode {i}" for i in picked]
     keys = [jax.random.wrap_key_data(reset_key_data(e, w)) for e, w in zip(episodes, where)]
@@ -179,7 +165,7 @@ def main(argv=None) -> int:
         "--ensemble", type=float, default=None, metavar="DECAY",
         help="execute the temporal ensemble of the chunks (as evaluate --ensemble)",
     )  # fmt: skip
-    p.add_argument("--pano-source", choices=("direct", "fisheye"), default="fisheye")
+    p.add_argument("--pano-source", choices=PANO_SOURCES, default="fisheye")
     p.add_argument("--out", default="runs/diagnose_grasp")
     args = p.parse_args(argv)
     if args.task not in TASKS:

@@ -43,7 +43,12 @@ from tqdm import tqdm
 
 from data_pipeline import Dataset
 from data_pipeline.manifest import NORM_STATS_NAME
-from data_pipeline.replay import ReplayPolicy, first_frame_reset_key, reset_key_data
+from data_pipeline.replay import (
+    ReplayPolicy,
+    episodes_by_setting,
+    first_frame_reset_key,
+    reset_key_data,
+)
 from data_pipeline.transforms import load_norm_stats
 from experiments import policies
 from sim import metrics
@@ -147,19 +152,14 @@ def dataset_layouts(dataset: str, task: str, settings: list[str], per_setting: i
     """The first ``per_setting`` recorded reset keys of each setting of ``task`` in a dataset:
     {setting: [key]}. Raises ValueError when a setting has fewer episodes."""
     ds = Dataset(dataset)
-    layouts = {s: [] for s in settings}
-    for i, e in enumerate(ds.episodes):
-        s = e.get("spatial_setting")
-        if e["task"] == task and s in layouts and len(layouts[s]) < per_setting:
-            key = first_frame_reset_key(ds, i, f"{dataset} episode {i}")
-            layouts[s].append(jax.random.wrap_key_data(key))
-    short = {s: len(k) for s, k in layouts.items() if len(k) < per_setting}
-    if short:
-        raise ValueError(
-            f"{dataset}: {per_setting} {task} layouts wanted per setting, found "
-            + ", ".join(f"{s}: {n}" for s, n in short.items())
-        )
-    return layouts
+    picked = episodes_by_setting(ds, task, settings, per_setting, noun="layouts")
+    return {
+        s: [
+            jax.random.wrap_key_data(first_frame_reset_key(ds, i, f"{dataset} episode {i}"))
+            for i in idx
+        ]
+        for s, idx in picked.items()
+    }
 
 
 def evaluate_replay(
