@@ -37,7 +37,7 @@ from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
 from sim.cameras import Cameras, frame_poses
 from sim.env import FISHEYE_CAMERA, MujocoEnv
-from sim.experts import MAX_STANDOFF, ActionNoise, ArmIK, make_expert, run_episode
+from sim.experts import MAX_DETOUR, MAX_STANDOFF, ActionNoise, ArmIK, make_expert, run_episode
 from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
 
@@ -65,12 +65,20 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--action-noise", default=None, metavar="ARM,LINEAR,ANGULAR",
         help="DART: execute the expert's commands plus Gaussian noise of these stds (rad, m/s, "
         "rad/s; e.g. 0.02,0.02,0.1), record the expert's own; the executed commands go to the "
-        f"extra {EXECUTED_ACTION_EXTRA!r}",
+        f"extra {EXECUTED_ACTION_EXTRA!r}. Keyed form: arm=,linear=,angular= as before, "
+        "relative= (linear noise per unit of speed) and tau= (s, correlation time), e.g. "
+        "relative=0.3,tau=0.5",
     )  # fmt: skip
     p.add_argument(
         "--standoff", type=float, default=0.0, metavar="M",
         help="move each pick/place drive goal by up to M metres forward and sideways (uniform; "
         "max 0.08), so that the arm reaches from varied base poses",
+    )  # fmt: skip
+    p.add_argument(
+        "--detour", type=float, default=0.0, metavar="M",
+        help=f"each drive first settles on a decoy goal up to M metres off its goal (uniform in "
+        f"x and y; max {MAX_DETOUR}) while the recorded base commands already aim at the goal: "
+        "demonstrations of the correction from a base that stopped off",
     )  # fmt: skip
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
@@ -92,6 +100,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--max-steps must be >= 1, got {args.max_steps}")
     if not 0.0 <= args.standoff <= MAX_STANDOFF:
         p.error(f"--standoff must be in [0, {MAX_STANDOFF}] m, got {args.standoff}")
+    if not 0.0 <= args.detour <= MAX_DETOUR:
+        p.error(f"--detour must be in [0, {MAX_DETOUR}] m, got {args.detour}")
     return args
 
 
@@ -101,12 +111,12 @@ class Collector:
     def __init__(
         self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
         pano_source: str = "direct", keep_fisheye: bool = False,
-        noise: ActionNoise | None = None, standoff: float = 0.0,
+        noise: ActionNoise | None = None, standoff: float = 0.0, detour: float = 0.0,
     ):  # fmt: skip
         self.task = get_task(task_name)
         self.noise = noise
         self.env = MujocoEnv(task_name, max_steps=max_steps)
-        self.expert = make_expert(self.env, ArmIK(), standoff)
+        self.expert = make_expert(self.env, ArmIK(), standoff, detour)
         self.cameras = Cameras(
             self.env.model, self.env.sim.geom_class, image_size, pano_height,
             pano_source=pano_source, keep_fisheye=keep_fisheye,
@@ -179,6 +189,7 @@ def main(argv=None) -> int:
         keep_fisheye=args.keep_fisheye,
         noise=noise,
         standoff=args.standoff,
+        detour=args.detour,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

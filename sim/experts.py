@@ -45,6 +45,8 @@ ARM_MOUNT_Y = {arm: robot_mjcf.ARM_MOUNT_POS[arm][1] for arm in embodiment.ARMS}
 REACH_X = 0.52
 # The largest standoff offset (m): the arm's comfortable reach around REACH_X.
 MAX_STANDOFF = 0.08
+# The largest detour offset (m): a few times the 2-5 cm stop errors of cloned policies.
+MAX_DETOUR = 0.1
 # Per-step cap of an arm joint target change: the embodiment's joint speed limit.
 MAX_JOINT_STEP = embodiment.PIPER_JOINT_VELOCITY_LIMIT * DT
 
@@ -54,43 +56,102 @@ class ActionNoise:
     """Gaussian noise added to the expert's commands before the env executes them (DART,
     Laskey et al. 2017): the recorded action stays the expert's own, so the data show the
     expert's corrections from the states its perturbed execution reaches, the states a learned
-    policy's small errors lead to. Grippers are never perturbed."""
+    policy's small errors lead to. Grippers are never perturbed.
+
+    White noise (``tau`` = 0) of a few cm/s averages out within a few steps: the base strays by
+    millimetres, while a cloned policy's base errors are biases held over whole chunks that
+    add up to centimetres (experiments/RESULTS.md). ``tau`` > 0 makes every component an
+    Ornstein-Uhlenbeck process of the same stationary std, and ``base_relative`` adds a
+    perturbation of the linear twist proportional to its speed (in both directions, so a
+    straight drive drifts sideways too), which vanishes as the expert settles on its goal and
+    so never keeps it from reaching its tolerance.
+    """
 
     arm: float = 0.0  # rad, per-step std of each arm joint target
     base_linear: float = 0.0  # m/s, per-step std of v_x and v_y
     base_angular: float = 0.0  # rad/s, per-step std of ω
+    base_relative: float = 0.0  # std of the linear twist's perturbation per unit of its speed
+    tau: float = 0.0  # s, correlation time of every component (0 = independent per step)
+
+    FIELDS = ("arm", "base_linear", "base_angular", "base_relative", "tau")
+    # The short names of the keyed form of ``parse``.
+    KEYS = {"arm": "arm", "linear": "base_linear", "angular": "base_angular",
+            "relative": "base_relative", "tau": "tau"}  # fmt: skip
 
     def __post_init__(self):
-        for name in ("arm", "base_linear", "base_angular"):
+        for name in self.FIELDS:
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"action noise {name} must be >= 0, got {getattr(self, name)}")
 
     @classmethod
     def parse(cls, text: str) -> ActionNoise:
-        """``"ARM,LINEAR,ANGULAR"`` (e.g. ``"0.02,0.02,0.1"``) → ActionNoise."""
-        parts = text.split(",")
+        """``"ARM,LINEAR,ANGULAR"`` (e.g. ``"0.02,0.02,0.1"``) or the keyed form
+        ``"linear=0.02,relative=0.3,tau=0.5"`` (keys arm, linear, angular, relative, tau;
+        missing ones are 0) → ActionNoise."""
+        parts = [p.strip() for p in text.split(",")]
+        if any("=" in p for p in parts):
+            values = {}
+            for part in parts:
+                key, _, value = part.partition("=")
+                if key not in cls.KEYS:
+                    raise ValueError(
+                        f"action noise key must be one of {', '.join(cls.KEYS)}, got {key!r} "
+                        f"in {text!r}"
+                    )
+                try:
+                    values[cls.KEYS[key]] = float(value)
+                except ValueError:
+                    raise ValueError(
+                        f"action noise {key} must be a number, got {value!r} in {text!r}"
+                    ) from None
+            return cls(**values)
         try:
             values = [float(p) for p in parts]
         except ValueError:
             values = []
         if len(values) != 3:
             raise ValueError(
-                f"action noise must be three numbers ARM,LINEAR,ANGULAR (rad, m/s, rad/s), "
-                f"got {text!r}"
+                f"action noise must be three numbers ARM,LINEAR,ANGULAR (rad, m/s, rad/s) or "
+                f"KEY=VALUE pairs (keys {', '.join(cls.KEYS)}), got {text!r}"
             )
         return cls(*values)
 
     @property
     def active(self) -> bool:
-        return self.arm > 0 or self.base_linear > 0 or self.base_angular > 0
+        return any(getattr(self, n) > 0 for n in self.FIELDS if n != "tau")
 
     def sigma(self) -> np.ndarray:
-        """Per-dimension std [17] in the action layout."""
+        """Per-dimension std [17] in the action layout (the additive part)."""
         out = np.zeros(embodiment.ACTION_DIM)
         out[embodiment.ACTION.arm] = self.arm
         base = embodiment.ACTION.base
         out[base] = (self.base_linear, self.base_linear, self.base_angular)
         return out
+
+    def sampler(self, rng: np.random.Generator):
+        """A fresh episode's perturbation: ``perturb(action [17]) -> command [17]`` float32,
+        stateful when ``tau`` > 0 (call once per control step, in order)."""
+        sigma = self.sigma()
+        lin = embodiment.ACTION.base.start + np.arange(2)
+        # Per-step decay of the OU processes; a = 0 is independent noise.
+        a = float(np.exp(-DT / self.tau)) if self.tau > 0 else 0.0
+        b = float(np.sqrt(1.0 - a * a))
+        state = {"add": None, "rel": None}
+
+        def step(name, shape):
+            fresh = rng.normal(size=shape)
+            state[name] = fresh if state[name] is None else a * state[name] + b * fresh
+            return state[name]
+
+        def perturb(action):
+            action = np.asarray(action, np.float32)
+            command = action + step("add", action.shape) * sigma
+            if self.base_relative > 0:
+                speed = float(np.linalg.norm(action[lin]))
+                command[lin] += speed * self.base_relative * step("rel", (2,))
+            return command.astype(np.float32)
+
+        return perturb
 
 
 def wrap(angle):
@@ -172,28 +233,38 @@ class ArmIK:
 class Expert(abc.ABC):
     """Base class: the motion primitives and the action bookkeeping of a scripted expert."""
 
-    def __init__(self, env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0):
+    def __init__(
+        self, env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0,
+        detour: float = 0.0,
+    ):  # fmt: skip
         if not 0.0 <= standoff <= MAX_STANDOFF:
             raise ValueError(f"standoff must be in [0, {MAX_STANDOFF}] m, got {standoff}")
+        if not 0.0 <= detour <= MAX_DETOUR:
+            raise ValueError(f"detour must be in [0, {MAX_DETOUR}] m, got {detour}")
         self.env = env
         self.ik = ik or ArmIK()
         # m: each pick/place drive goal is moved by up to this, forward and sideways in the
         # base frame (uniform), so that the arm reaches from varied base poses (see stop_for).
         self.standoff = float(standoff)
+        # m: each drive first settles on a decoy goal up to this far from its goal (see drive).
+        self.detour = float(detour)
+        # The base command to record instead of the executed one, while a detour is executed.
+        self.base_label: np.ndarray | None = None
         self._plan: Iterator[np.ndarray] | None = None
         self._rng: np.random.Generator | None = None
 
     # ---- public --------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator | None = None) -> None:
-        """Start a new script; call after ``env.reset``. ``rng`` draws the standoff offsets
-        (required when ``standoff`` > 0)."""
-        if self.standoff > 0 and rng is None:
-            raise ValueError("an expert with a standoff needs an rng at reset")
+        """Start a new script; call after ``env.reset``. ``rng`` draws the standoff and detour
+        offsets (required when either is > 0)."""
+        if (self.standoff > 0 or self.detour > 0) and rng is None:
+            raise ValueError("an expert with a standoff or a detour needs an rng at reset")
         self._rng = rng
         d, idx = self.env.data, self.env.index
         self.q = np.array(d.qpos[idx.arm_qpos], dtype=np.float64)  # arm joint targets [12]
         self.grip = np.zeros(2)  # gripper commands (left, right)
         self.base_cmd = np.zeros(3)
+        self.base_label = None
         self._plan = self.script()
         self.finished = False
 
@@ -206,7 +277,17 @@ class Expert(abc.ABC):
         except StopIteration:
             self.finished = True
             self.base_cmd = np.zeros(3)
+            self.base_label = None
             return self._action()
+
+    def label(self, action) -> np.ndarray:
+        """What to record for ``action`` (the last :meth:`act`): the action itself, except
+        during a detour, where its base part is the command toward the drive's real goal."""
+        if self.base_label is None:
+            return np.asarray(action, np.float32)
+        out = np.array(action, np.float32)
+        out[embodiment.ACTION.base] = self.base_label
+        return out
 
     @abc.abstractmethod
     def script(self) -> Iterator[np.ndarray]:
@@ -252,14 +333,51 @@ class Expert(abc.ABC):
         tol_yaw: float = 0.015,
         max_steps: int = 250,
     ) -> Iterator[np.ndarray]:
-        """Take the base to the world pose ``goal`` (x, y, yaw): spin, then translate."""
+        """Take the base to the world pose ``goal`` (x, y, yaw): spin, then translate.
+
+        With a ``detour``, the base first settles on a decoy goal, offset from ``goal`` by a
+        uniform draw of up to ``detour`` in x and y, while every recorded command is the one
+        toward ``goal`` from the state reached (DART's split of executed and recorded actions,
+        with the perturbation a policy's integrated error makes: a base that slows down a few
+        centimetres off). The demonstrations then show the correction from where a cloned
+        policy's base stops, which the clean expert never visits (experiments/RESULTS.md).
+        """
         goal = np.asarray(goal, dtype=np.float64)
+        law = dict(v_max=v_max, w_max=w_max, tol_xy=tol_xy, tol_yaw=tol_yaw)
+        steps = 0
+        if self.detour > 0:
+            decoy = goal.copy()
+            decoy[:2] += self._rng.uniform(-self.detour, self.detour, 2)
+            toward_goal = self._twist_law(goal, **law)
+            for cmd in self._twist_law(decoy, **law):
+                steps += 1
+                if cmd is None or steps > max_steps:
+                    break
+                self.base_cmd = cmd
+                # The law's state (its spin flag) follows the executed path toward the goal.
+                self.base_label = next(toward_goal)
+                if self.base_label is None:
+                    self.base_label = np.zeros(3)
+                yield self._action()
+            self.base_label = None
+            steps = 0
+        for cmd in self._twist_law(goal, **law):
+            steps += 1
+            if cmd is None or steps > max_steps:
+                break
+            self.base_cmd = cmd
+            yield self._action()
+        self.base_cmd = np.zeros(3)
+
+    def _twist_law(self, goal, *, v_max, w_max, tol_xy, tol_yaw) -> Iterator[np.ndarray | None]:
+        """The drive's feedback law toward ``goal``: one base command [3] per step, from the
+        pose at each ``next``; None once settled there (and ever after)."""
         gain, w_gain = 3.0, 4.0
         # Translating with ω = 0 leaves the yaw where the spin put it; a fresh spin is needed
         # only if it drifts out of this band (the final check still asks for tol_yaw).
         band = 3.0 * tol_yaw
         spinning = True
-        for _ in range(max_steps):
+        while True:
             pose = self.base_pose()
             err = goal[:2] - pose[:2]
             err_yaw = wrap(goal[2] - pose[2])
@@ -270,7 +388,8 @@ class Expert(abc.ABC):
                 and np.linalg.norm(qvel[:2]) < 0.05
                 and abs(qvel[2]) < 0.1
             ):
-                break
+                while True:
+                    yield None
             xy_done = np.linalg.norm(err) < tol_xy
             if spinning:
                 spinning = abs(err_yaw) >= (tol_yaw if xy_done else 0.5 * tol_yaw)
@@ -278,16 +397,14 @@ class Expert(abc.ABC):
                 spinning = abs(err_yaw) > (tol_yaw if xy_done else band)
             if spinning:
                 w = float(np.clip(w_gain * err_yaw, -w_max, w_max))
-                self.base_cmd = np.array([0.0, 0.0, w])
+                yield np.array([0.0, 0.0, w])
             else:
                 v = gain * err
                 speed = np.linalg.norm(v)
                 if speed > v_max:
                     v *= v_max / speed
                 c, s = np.cos(pose[2]), np.sin(pose[2])
-                self.base_cmd = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], 0.0])
-            yield self._action()
-        self.base_cmd = np.zeros(3)
+                yield np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], 0.0])
 
     def move_tcp(
         self,
@@ -567,15 +684,18 @@ EXPERTS: dict[str, type[Expert]] = {
 }
 
 
-def make_expert(env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0) -> Expert:
-    """The scripted expert of the env's task (``standoff``: see :meth:`Expert.stop_for`)."""
+def make_expert(
+    env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0, detour: float = 0.0
+) -> Expert:
+    """The scripted expert of the env's task (``standoff``: see :meth:`Expert.stop_for`;
+    ``detour``: see :meth:`Expert.drive`)."""
     try:
         cls = EXPERTS[env.task.name]
     except KeyError:
         raise KeyError(
             f"no expert for task {env.task.name!r}; experts exist for: {', '.join(EXPERTS)}"
         ) from None
-    return cls(env, ik, standoff)
+    return cls(env, ik, standoff, detour)
 
 
 def run_episode(
@@ -603,28 +723,32 @@ def run_episode(
     mode's executable twist), not the expert's raw command; with noise, the expert's command
     clipped to the base limits (the mode was chosen for the noisy command, not the expert's).
 
-    ``expert_rng`` draws an expert's standoff offsets (:meth:`Expert.stop_for`). With ``noise``
-    (drawn from ``noise_rng``), the env executes the expert's command plus
-    noise; "actions" stay the expert's command and, with ``record``, "executed" [t, 17] holds
-    the command the env was given (raw: the base part before mode selection, which a replay
-    must repeat to select the same modes).
+    ``expert_rng`` draws an expert's standoff and detour offsets (:meth:`Expert.stop_for`,
+    :meth:`Expert.drive`). With ``noise`` (drawn from ``noise_rng``), the env executes the
+    expert's command plus noise; "actions" stay the expert's command (during a detour, its
+    command toward the real goal: :meth:`Expert.label`) and, with ``record``, "executed" [t, 17]
+    holds the command the env was given (raw: the base part before mode selection, which a
+    replay must repeat to select the same modes).
     """
     obs = env.reset(key, setting)
     expert.reset(expert_rng)
     states, actions, executed, frames, modes, moving = [], [], [], [], [], []
-    sigma = noise.sigma() if noise is not None and noise.active else None
-    if sigma is not None and noise_rng is None:
+    noisy = noise is not None and noise.active
+    if noisy and noise_rng is None:
         raise ValueError("run_episode with action noise needs noise_rng")
+    perturb = noise.sampler(noise_rng) if noisy else None
+    # Recorded actions differ from the executed ones: keep both.
+    split = noisy or expert.detour > 0
 
     def as_recorded(action):
         out = np.array(action, np.float32)
         base = embodiment.ACTION.base
-        if sigma is None:
+        if not split:
             out[base] = env.preview_base(action[base])
         else:
-            # The mode the noise made the base select is no part of the expert's intent (its
-            # clean spin previewed in a noise-chosen crab would record ω = 0): the label is the
-            # expert's own twist, clipped to the base's limits as the env clips it.
+            # The mode the perturbation made the base select is no part of the expert's intent
+            # (its clean spin previewed in a noise-chosen crab would record ω = 0): the label is
+            # the expert's own twist, clipped to the base's limits as the env clips it.
             out[base] = np.clip(
                 action[base], embodiment.ACTION_LOWER[base], embodiment.ACTION_UPPER[base]
             )
@@ -640,10 +764,10 @@ def run_episode(
     while not env.done:
         action = expert.act()
         command = action
-        if sigma is not None:  # float32, as recorded, so that a replay gives the env the same
-            command = (action + noise_rng.normal(size=action.shape) * sigma).astype(np.float32)
+        if noisy:  # float32, as recorded, so that a replay gives the env the same
+            command = perturb(action)
         if record:
-            keep(action, command)
+            keep(expert.label(action), command)
         obs = env.step(command)
         modes.append(env.info["base_mode_index"])
         moving.append(bool(np.any(env.info["base_twist"] != 0.0)))
@@ -667,7 +791,7 @@ def run_episode(
             actions=np.asarray(actions, np.float32),
             frames=frames,
         )
-        if sigma is not None:
+        if split:
             out["executed"] = np.asarray(executed, np.float32)
     return out
 

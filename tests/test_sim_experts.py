@@ -174,3 +174,81 @@ def test_a_standoff_varies_where_the_arm_grasps_from_and_the_expert_still_succee
         run_episode(env, jittered, keys[0])
     with pytest.raises(ValueError, match="standoff"):
         make_expert(env, _ik(), standoff=MAX_STANDOFF + 0.01)
+
+
+def test_a_detour_records_the_correction_toward_the_real_goal_and_still_succeeds():
+    """With a detour the base first settles on a decoy goal while the recorded base commands
+    already aim at the real one: after the detour the labels point from where the base stands
+    to where the clean expert stops, the executed commands do not, and the episode succeeds."""
+    from panovla_jax import embodiment
+    from sim.experts import MAX_DETOUR
+
+    env = MujocoEnv("move_pen")
+    plain, detouring = make_expert(env, _ik()), make_expert(env, _ik(), detour=0.05)
+    key = jax.random.key(310)
+    clean = run_episode(env, plain, key, setting="front", record=True)
+    out = run_episode(
+        env, detouring, key, setting="front", record=True, expert_rng=np.random.default_rng(3)
+    )
+    assert clean["success"] and out["success"]
+    assert "executed" not in clean
+    base = embodiment.ACTION.base
+    xy = embodiment.STATE.base.start + np.arange(2)
+    lin = base.start + np.arange(2)
+    split = np.nonzero(np.abs(out["actions"][:, lin] - out["executed"][:, lin]).max(1) > 1e-3)[0]
+    assert len(split) > 10
+    np.testing.assert_array_equal(out["actions"][:, : base.start], out["executed"][:, : base.start])
+    # The clean expert's stop before the grasp: the same pose the detour's run reaches.
+    grip = embodiment.ACTION.gripper.start + 1
+    stop = clean["states"][np.nonzero(clean["actions"][:, grip] > 0.5)[0][0], xy]
+    close = np.nonzero(out["actions"][:, grip] > 0.5)[0][0]
+    reached = out["states"][close, xy]
+    assert np.linalg.norm(reached - stop) < 0.02
+    # The first drive's last detour frame: the base has settled on the decoy, away from the
+    # stop, and the recorded twist (robot frame) points at the stop while the executed one is
+    # near zero.
+    t = split[split < close][-1]
+    s = out["states"][t]
+    theta = s[embodiment.STATE.base.start + 2]
+    c, si = np.cos(theta), np.sin(theta)
+    to_stop = stop - s[xy]
+    assert np.linalg.norm(to_stop) > 0.01
+    label = out["actions"][t, lin]
+    world = np.array([c * label[0] - si * label[1], si * label[0] + c * label[1]])
+    cos = world @ to_stop / (np.linalg.norm(world) * np.linalg.norm(to_stop))
+    assert cos > 0.95
+    assert np.linalg.norm(out["executed"][t, lin]) < 0.5 * np.linalg.norm(label)
+    with pytest.raises(ValueError, match="rng"):
+        run_episode(env, detouring, key)
+    with pytest.raises(ValueError, match="detour"):
+        make_expert(env, _ik(), detour=MAX_DETOUR + 0.01)
+
+
+def test_correlated_action_noise_keeps_its_std_and_persists_over_steps():
+    """``tau`` turns the per-step noise into an OU process of the same std, and the
+    speed-relative part scales with the commanded speed and vanishes at rest."""
+    from panovla_jax import embodiment
+    from sim.experts import ActionNoise
+
+    lin = embodiment.ACTION.base.start
+    moving = np.zeros(embodiment.ACTION_DIM, np.float32)
+    moving[lin] = 0.5
+
+    def draws(noise, action, n=4000):
+        perturb = noise.sampler(np.random.default_rng(0))
+        return np.stack([perturb(action) - action for _ in range(n)])
+
+    white = draws(ActionNoise(base_linear=0.02), moving)[:, lin]
+    red = draws(ActionNoise.parse("linear=0.02,tau=0.5"), moving)[:, lin]
+    for x in (white, red):
+        assert 0.016 < x.std() < 0.024
+    lag1 = [np.corrcoef(x[:-1], x[1:])[0, 1] for x in (white, red)]
+    assert abs(lag1[0]) < 0.1 and lag1[1] > 0.85  # exp(-0.04 / 0.5) = 0.92
+    rel = ActionNoise.parse("relative=0.3,tau=0.5")
+    sideways = draws(rel, moving)[:, lin + 1]
+    assert 0.1 < sideways.std() < 0.2  # 0.3 of 0.5 m/s, across the direction of travel too
+    assert np.abs(draws(rel, np.zeros_like(moving), n=50)).max() == 0.0
+    assert ActionNoise.parse("0.02,0.02,0.1") == ActionNoise(0.02, 0.02, 0.1)
+    for bad, what in (("speed=1", "key"), ("tau=x", "tau"), ("linear=-1", "base_linear")):
+        with pytest.raises(ValueError, match=what):
+            ActionNoise.parse(bad)

@@ -56,23 +56,31 @@ def test_replay_names_a_missing_reset_key(move_pen_episodes):
         reset_key_data(stripped, "episode 0")
 
 
-def test_dart_episodes_record_the_expert_and_replay_what_was_executed(tmp_path):
-    """Collection with action noise: the env executed the noisy commands (kept in an extra),
-    the recorded actions are the expert's own, stepping the env with the executed ones
-    reproduces the recorded states, and they succeed through the evaluator's action path."""
-    root = tmp_path / "dart"
+@pytest.mark.parametrize(
+    "option", [["--action-noise", "0.02,0.05,0.3"], ["--detour", "0.05"]], ids=["dart", "detour"]
+)
+def test_perturbed_episodes_record_the_expert_and_replay_what_was_executed(tmp_path, option):
+    """Collection with action noise or a detour: the env executed the perturbed commands
+    (kept in an extra), the recorded actions are the expert's own, stepping the env with the
+    executed ones reproduces the recorded states, and they succeed through the evaluator's
+    action path."""
+    root = tmp_path / "perturbed"
     rc = collect.main(
         ["--task", "move_pen", "--episodes", "1", "--out", str(root), "--image-size", "8",
-         "--pano-height", "8", "--action-noise", "0.02,0.05,0.3"]
+         "--pano-height", "8", *option]
     )  # fmt: skip
     assert rc == 0
     ds = Dataset(root)
     ep = ds.episode(0)
     executed = ep.extras[EXECUTED_ACTION_EXTRA]
     assert executed.shape == ep.action.shape
-    arm = embodiment.ACTION.arm
+    arm, base = embodiment.ACTION.arm, embodiment.ACTION.base
     gap = np.abs(executed[:, arm] - ep.action[:, arm])
-    assert 0.005 < gap.mean() < 0.05  # perturbed by about the requested 0.02 rad
+    if option[0] == "--action-noise":
+        assert 0.005 < gap.mean() < 0.05  # perturbed by about the requested 0.02 rad
+    else:  # a detour leaves the arms alone and changes where the base goes
+        assert gap.max() == 0.0
+        assert np.abs(executed[:, base] - ep.action[:, base]).max() > 0.05
     np.testing.assert_array_equal(executed[:, embodiment.ACTION.gripper],
                                   ep.action[:, embodiment.ACTION.gripper])  # fmt: skip
     norm_stats = compute_norm_stats(ds, action_horizon=16, progress=False)
@@ -96,4 +104,9 @@ def test_collect_names_a_malformed_action_noise(tmp_path, capsys):
     )  # fmt: skip
     assert rc == 2
     assert "--action-noise" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+    with pytest.raises(SystemExit):
+        collect.main(["--task", "move_pen", "--episodes", "1", "--out", str(tmp_path / "d"),
+                      "--detour", "0.5"])  # fmt: skip
+    assert "--detour must be in [0, 0.1]" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
