@@ -37,7 +37,15 @@ from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
 from sim.cameras import Cameras, frame_poses
 from sim.env import FISHEYE_CAMERA, MujocoEnv
-from sim.experts import MAX_DETOUR, MAX_STANDOFF, ActionNoise, ArmIK, make_expert, run_episode
+from sim.experts import (
+    DETOUR_LABELS,
+    MAX_DETOUR,
+    MAX_STANDOFF,
+    ActionNoise,
+    ArmIK,
+    make_expert,
+    run_episode,
+)
 from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
 
@@ -80,6 +88,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         f"x and y; max {MAX_DETOUR}) while the recorded base commands already aim at the goal: "
         "demonstrations of the correction from a base that stopped off",
     )  # fmt: skip
+    p.add_argument(
+        "--detour-labels", choices=DETOUR_LABELS, default="goal",
+        help="goal: record the commands toward the real goal during the detour (DART's split; "
+        "executed ones in the extra); executed: record the detour as driven",
+    )  # fmt: skip
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100")
@@ -112,11 +125,12 @@ class Collector:
         self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
         pano_source: str = "direct", keep_fisheye: bool = False,
         noise: ActionNoise | None = None, standoff: float = 0.0, detour: float = 0.0,
+        detour_labels: str = "goal",
     ):  # fmt: skip
         self.task = get_task(task_name)
         self.noise = noise
         self.env = MujocoEnv(task_name, max_steps=max_steps)
-        self.expert = make_expert(self.env, ArmIK(), standoff, detour)
+        self.expert = make_expert(self.env, ArmIK(), standoff, detour, detour_labels)
         self.cameras = Cameras(
             self.env.model, self.env.sim.geom_class, image_size, pano_height,
             pano_source=pano_source, keep_fisheye=keep_fisheye,
@@ -190,6 +204,7 @@ def main(argv=None) -> int:
         noise=noise,
         standoff=args.standoff,
         detour=args.detour,
+        detour_labels=args.detour_labels,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

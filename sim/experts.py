@@ -47,6 +47,10 @@ REACH_X = 0.52
 MAX_STANDOFF = 0.08
 # The largest detour offset (m): a few times the 2-5 cm stop errors of cloned policies.
 MAX_DETOUR = 0.1
+# What a detour's drive records (Expert.drive): "goal", the command toward the real goal from
+# each state reached (DART's split), or "executed", the detour itself (a recovery the
+# demonstration really makes).
+DETOUR_LABELS = ("goal", "executed")
 # Per-step cap of an arm joint target change: the embodiment's joint speed limit.
 MAX_JOINT_STEP = embodiment.PIPER_JOINT_VELOCITY_LIMIT * DT
 
@@ -235,12 +239,16 @@ class Expert(abc.ABC):
 
     def __init__(
         self, env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0,
-        detour: float = 0.0,
+        detour: float = 0.0, detour_labels: str = "goal",
     ):  # fmt: skip
         if not 0.0 <= standoff <= MAX_STANDOFF:
             raise ValueError(f"standoff must be in [0, {MAX_STANDOFF}] m, got {standoff}")
         if not 0.0 <= detour <= MAX_DETOUR:
             raise ValueError(f"detour must be in [0, {MAX_DETOUR}] m, got {detour}")
+        if detour_labels not in DETOUR_LABELS:
+            raise ValueError(
+                f"detour_labels must be one of {', '.join(DETOUR_LABELS)}, got {detour_labels!r}"
+            )
         self.env = env
         self.ik = ik or ArmIK()
         # m: each pick/place drive goal is moved by up to this, forward and sideways in the
@@ -248,6 +256,7 @@ class Expert(abc.ABC):
         self.standoff = float(standoff)
         # m: each drive first settles on a decoy goal up to this far from its goal (see drive).
         self.detour = float(detour)
+        self.detour_labels = detour_labels
         # The base command to record instead of the executed one, while a detour is executed.
         self.base_label: np.ndarray | None = None
         self._plan: Iterator[np.ndarray] | None = None
@@ -336,11 +345,13 @@ class Expert(abc.ABC):
         """Take the base to the world pose ``goal`` (x, y, yaw): spin, then translate.
 
         With a ``detour``, the base first settles on a decoy goal, offset from ``goal`` by a
-        uniform draw of up to ``detour`` in x and y, while every recorded command is the one
-        toward ``goal`` from the state reached (DART's split of executed and recorded actions,
-        with the perturbation a policy's integrated error makes: a base that slows down a few
-        centimetres off). The demonstrations then show the correction from where a cloned
-        policy's base stops, which the clean expert never visits (experiments/RESULTS.md).
+        uniform draw of up to ``detour`` in x and y, then drives on to ``goal``: the
+        demonstrations show the correction from where a cloned policy's base stops, which the
+        clean expert never visits (experiments/RESULTS.md). With ``detour_labels`` "goal" every
+        command recorded on the way to the decoy is the one toward ``goal`` from the state
+        reached (DART's split of executed and recorded actions); with "executed" the detour is
+        recorded as driven. A chunk of split labels holds commands from states its own first
+        commands do not lead to, which a chunking policy cannot fit (the figures).
         """
         goal = np.asarray(goal, dtype=np.float64)
         law = dict(v_max=v_max, w_max=w_max, tol_xy=tol_xy, tol_yaw=tol_yaw)
@@ -355,9 +366,9 @@ class Expert(abc.ABC):
                     break
                 self.base_cmd = cmd
                 # The law's state (its spin flag) follows the executed path toward the goal.
-                self.base_label = next(toward_goal)
-                if self.base_label is None:
-                    self.base_label = np.zeros(3)
+                label = next(toward_goal)
+                if self.detour_labels == "goal":
+                    self.base_label = np.zeros(3) if label is None else label
                 yield self._action()
             self.base_label = None
             steps = 0
@@ -685,17 +696,18 @@ EXPERTS: dict[str, type[Expert]] = {
 
 
 def make_expert(
-    env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0, detour: float = 0.0
-) -> Expert:
+    env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0, detour: float = 0.0,
+    detour_labels: str = "goal",
+) -> Expert:  # fmt: skip
     """The scripted expert of the env's task (``standoff``: see :meth:`Expert.stop_for`;
-    ``detour``: see :meth:`Expert.drive`)."""
+    ``detour``, ``detour_labels``: see :meth:`Expert.drive`)."""
     try:
         cls = EXPERTS[env.task.name]
     except KeyError:
         raise KeyError(
             f"no expert for task {env.task.name!r}; experts exist for: {', '.join(EXPERTS)}"
         ) from None
-    return cls(env, ik, standoff, detour)
+    return cls(env, ik, standoff, detour, detour_labels)
 
 
 def run_episode(
@@ -738,7 +750,7 @@ def run_episode(
         raise ValueError("run_episode with action noise needs noise_rng")
     perturb = noise.sampler(noise_rng) if noisy else None
     # Recorded actions differ from the executed ones: keep both.
-    split = noisy or expert.detour > 0
+    split = noisy or (expert.detour > 0 and expert.detour_labels == "goal")
 
     def as_recorded(action):
         out = np.array(action, np.float32)

@@ -218,10 +218,20 @@ def test_a_detour_records_the_correction_toward_the_real_goal_and_still_succeeds
     cos = world @ to_stop / (np.linalg.norm(world) * np.linalg.norm(to_stop))
     assert cos > 0.95
     assert np.linalg.norm(out["executed"][t, lin]) < 0.5 * np.linalg.norm(label)
+    # Recorded as driven: the same executed path, the base labels now the detour's own.
+    driven = make_expert(env, _ik(), detour=0.05, detour_labels="executed")
+    rec = run_episode(
+        env, driven, key, setting="front", record=True, expert_rng=np.random.default_rng(3)
+    )
+    assert rec["success"] and "executed" not in rec
+    np.testing.assert_allclose(rec["states"], out["states"], atol=1e-6)
+    np.testing.assert_allclose(rec["actions"][t, lin], out["executed"][t, lin], atol=1e-6)
     with pytest.raises(ValueError, match="rng"):
         run_episode(env, detouring, key)
     with pytest.raises(ValueError, match="detour"):
         make_expert(env, _ik(), detour=MAX_DETOUR + 0.01)
+    with pytest.raises(ValueError, match="detour_labels"):
+        make_expert(env, _ik(), detour=0.05, detour_labels="both")
 
 
 def test_correlated_action_noise_keeps_its_std_and_persists_over_steps():
