@@ -1,10 +1,11 @@
 #!/bin/bash
 # The model benchmarks of issues 9 and 16 on one GPU: the variants not yet timed, each beside its
-# baseline, in one go (under 10 minutes of compiling and timing on an H100 with an empty
-# compilation cache; each command is cut at its own timeout, so one stall cannot take the call).
-# Rounds 1-5's commands are in BENCHMARKS.md with their figures.
+# baseline (each command is cut at its own timeout, so one stall cannot take the call; with an
+# empty compilation cache the whole takes about 14 minutes, so PART splits it into two device
+# calls). Rounds 1-6's commands are in BENCHMARKS.md with their figures.
 #
-#   bash experiments/bench_gpu.sh [RESULTS_DIR]        (from the repository root)
+#   PART=model bash experiments/bench_gpu.sh [RESULTS_DIR]   (from the repository root)
+#   PART=sim bash experiments/bench_gpu.sh [RESULTS_DIR]
 #
 # Each bench_model call times its variants in one process from the same parameters and inputs
 # and reports every variant's difference from the first (sampled actions; first-step loss and
@@ -22,21 +23,30 @@ FLOW_UNROLL="model.flow_unroll=true"
 SAVEABLE="model.remat_policy=dots_with_no_batch_dims_saveable"
 run() { echo "### $(date -u +%H:%M:%S) $*"; timeout "${STEP_TIMEOUT:-240}" python3 -m experiments.bench_model "$@"; }
 
-# Round 6: what round 5's cuts left (BENCHMARKS.md). Each bench_model process spends about
-# 100 s on start-up and weights before its first compile (H200, round 5), and each compile takes
-# about 60 s, so a command's timeout must cover that plus 60-70 s per variant.
-# Target 1 (action latency, batch 1, 10 flow steps): the default sampler (einsum in Gemma under
-# "auto", cuDNN in SigLIP) against the same with the flow steps unrolled.
-STEP_TIMEOUT=${STEP_TIMEOUT_SAMPLE:-240} run --config panovla --modes sample \
-  --out "$R/panovla_sample.json" \
-  --variants "auto:;auto_unroll:$FLOW_UNROLL"
-# Target 3b (the paper's recipe, batch 64): auto (cuDNN in both: rounds 4 and 5's winner)
-# against auto with the remat policy that saves the matmul outputs.
-STEP_TIMEOUT=${STEP_TIMEOUT_TRAIN:-240} run --config panovla --batch 64 --steps 3 --modes step \
-  --out "$R/panovla_step.json" \
-  --variants "auto:;auto_saveable:$SAVEABLE"
-# Target 4: the simulator at batch 1024 (3 local views at 224², ERP 256×512), the full cast
-# beside the per-tile culled renderer.
-echo "### $(date -u +%H:%M:%S) bench_sim"
-timeout "${STEP_TIMEOUT_SIM:-100}" python3 -m experiments.bench_sim --batch 1024 --steps 10 \
-  --tile 8 16 --max-candidates 8 --out "$R/sim.json"
+# Round 7: what rounds 5 and 6 cut (BENCHMARKS.md). Each bench_model process spends about
+# 100 s on start-up and weights before its first compile (H200), and each compile takes about
+# 55-60 s, so a command needs 100 s plus 65-70 s per variant. Rounds 4-6 timed the baselines
+# (`auto`) three times and every cut took the variant behind them, so the untimed variant now
+# comes first. The simulator at batch 1024 needs about 85 s per configuration (round 6). PART
+# picks the commands: "model" (the two bench_model calls, about 560 s) or "sim" (about 280 s),
+# one device call each; empty runs both.
+PART=${PART:-}
+if [ "$PART" != sim ]; then
+  # Target 1 (action latency, batch 1, 10 flow steps): the flow steps unrolled, then the
+  # default sampler (einsum in Gemma, cuDNN in SigLIP: 31.43 ms on an H200 in round 6).
+  STEP_TIMEOUT=${STEP_TIMEOUT_SAMPLE:-280} run --config panovla --modes sample \
+    --out "$R/panovla_sample.json" \
+    --variants "auto_unroll:$FLOW_UNROLL;auto:"
+  # Target 3b (the paper's recipe, batch 64): the remat policy that saves the matmul outputs,
+  # then auto (cuDNN in both: 1755 ms, MFU 37.5% on an H200 in round 6).
+  STEP_TIMEOUT=${STEP_TIMEOUT_TRAIN:-280} run --config panovla --batch 64 --steps 3 --modes step \
+    --out "$R/panovla_step.json" \
+    --variants "auto_saveable:$SAVEABLE;auto:"
+fi
+if [ "$PART" != model ]; then
+  # Target 4: the simulator at batch 1024 (3 local views at 224², ERP 256×512), the full cast
+  # beside the per-tile culled renderer.
+  echo "### $(date -u +%H:%M:%S) bench_sim"
+  timeout "${STEP_TIMEOUT_SIM:-300}" python3 -m experiments.bench_sim --batch 1024 --steps 10 \
+    --tile 8 16 --max-candidates 8 --out "$R/sim.json"
+fi
