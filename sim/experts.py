@@ -77,13 +77,12 @@ class ActionNoise:
     base_relative: float = 0.0  # std of the linear twist's perturbation per unit of its speed
     tau: float = 0.0  # s, correlation time of every component (0 = independent per step)
 
-    FIELDS = ("arm", "base_linear", "base_angular", "base_relative", "tau")
-    # The short names of the keyed form of ``parse``.
+    # The short names of the keyed form of ``parse``, one per field.
     KEYS = {"arm": "arm", "linear": "base_linear", "angular": "base_angular",
             "relative": "base_relative", "tau": "tau"}  # fmt: skip
 
     def __post_init__(self):
-        for name in self.FIELDS:
+        for name in self.KEYS.values():
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"action noise {name} must be >= 0, got {getattr(self, name)}")
 
@@ -122,7 +121,7 @@ class ActionNoise:
 
     @property
     def active(self) -> bool:
-        return any(getattr(self, n) > 0 for n in self.FIELDS if n != "tau")
+        return any(getattr(self, n) > 0 for n in self.KEYS.values() if n != "tau")
 
     def sigma(self) -> np.ndarray:
         """Per-dimension std [17] in the action layout (the additive part)."""
