@@ -354,29 +354,24 @@ class Expert(abc.ABC):
         """
         goal = np.asarray(goal, dtype=np.float64)
         law = dict(v_max=v_max, w_max=w_max, tol_xy=tol_xy, tol_yaw=tol_yaw)
-        steps = 0
+        legs = [goal]
         if self.detour > 0:
             decoy = goal.copy()
             decoy[:2] += self._rng.uniform(-self.detour, self.detour, 2)
-            toward_goal = self._twist_law(goal, **law)
-            for cmd in self._twist_law(decoy, **law):
-                steps += 1
+            legs.insert(0, decoy)
+        for target in legs:
+            # The goal's law, stepped along the executed path (its spin flag follows it).
+            split = target is not goal and self.detour_labels == "goal"
+            toward_goal = self._twist_law(goal, **law) if split else None
+            for steps, cmd in enumerate(self._twist_law(target, **law), 1):
                 if cmd is None or steps > max_steps:
                     break
                 self.base_cmd = cmd
-                # The law's state (its spin flag) follows the executed path toward the goal.
-                label = next(toward_goal)
-                if self.detour_labels == "goal":
+                if toward_goal is not None:
+                    label = next(toward_goal)
                     self.base_label = np.zeros(3) if label is None else label
                 yield self._action()
             self.base_label = None
-            steps = 0
-        for cmd in self._twist_law(goal, **law):
-            steps += 1
-            if cmd is None or steps > max_steps:
-                break
-            self.base_cmd = cmd
-            yield self._action()
         self.base_cmd = np.zeros(3)
 
     def _twist_law(self, goal, *, v_max, w_max, tol_xy, tol_yaw) -> Iterator[np.ndarray | None]:
