@@ -253,6 +253,7 @@ def make_loader(
     early_repeat: int = 1,
     pano_target: bool = False,
     hidden_state: tuple[str, ...] = (),
+    privileged_scale: float = 1.0,
 ) -> Loader:
     """Batches of one JAX process's shard of a dataset (see the module docstring).
 
@@ -267,6 +268,7 @@ def make_loader(
     times per epoch (`RepeatEarlyFrames`; 0 / 1: every frame once). pano_target adds
     batch["pano_target"] = the same extra [B, p] (ModelConfig.pano_aux_dim's target).
     hidden_state: state dim names the model never sees (InputTransform.hidden_state).
+    privileged_scale: metres per input unit of the privileged positions.
     """
     root = Path(dataset_root)
     if batch_size < 1:
@@ -293,6 +295,7 @@ def make_loader(
         tokenizer=tokenizer,
         augment=AugmentConfig() if augment else None,
         hidden_state=tuple(hidden_state),
+        privileged_scale=privileged_scale,
     )
     source = FrameSource(
         root,
@@ -440,5 +443,6 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         early_repeat=getattr(data, "early_repeat", 1),
         pano_target=aux_dim > 0,
         hidden_state=tuple(getattr(data, "hidden_state", ())),
+        privileged_scale=getattr(data, "privileged_scale", 1.0),
     )
     return loader, norm_stats

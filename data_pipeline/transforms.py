@@ -284,8 +284,9 @@ class InputTransform:
     "pano" [H, W, 3] uint8 (with optional "pano_mask" bool, default True: False masks it out),
     "state" [d] float32, "instruction" str, and for training
     "actions" [h, d] absolute float32 with "action_mask" [h] bool. An optional "privileged"
-    [p] float32 (metres, sim only) fills the state's padding dims d .. d+p-1 as it is: only a
-    model with ``state_token`` reads them (the prompt carries the d real dims). An optional
+    [p] float32 (metres, sim only) fills the state's padding dims d .. d+p-1, divided by
+    ``privileged_scale``: only a model with ``state_token`` reads them (the prompt carries the
+    d real dims). An optional
     "pano_target" [p] float32 passes through as the sample's "pano_target".
     """
 
@@ -298,8 +299,11 @@ class InputTransform:
     # State dims (embodiment.STATE names) the model never sees: held at the normalised 0 in the
     # prompt and the continuous state alike. The relative actions still use the true state.
     hidden_state: tuple[str, ...] = ()
+    privileged_scale: float = 1.0  # metres per input unit of "privileged" (DataConfig's)
 
     def __post_init__(self):
+        if not (np.isfinite(self.privileged_scale) and self.privileged_scale > 0):
+            raise ValueError(f"privileged_scale must be > 0 metres, got {self.privileged_scale}")
         unknown = [n for n in self.hidden_state if n not in embodiment.STATE.names]
         if unknown:
             raise ValueError(
@@ -358,7 +362,7 @@ class InputTransform:
                     f"{privileged.shape[0]} privileged dims do not fit the state's padding "
                     f"({self.model_action_dim} - {state.shape[0]})"
                 )
-            state_in = np.concatenate([state_norm, privileged])
+            state_in = np.concatenate([state_norm, privileged / np.float32(self.privileged_scale)])
         obs = {
             "images": images,
             "image_masks": masks,

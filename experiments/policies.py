@@ -210,9 +210,11 @@ def build_transforms(
     model: ModelConfig,
     tokenizer_path: str | Path,
     hidden_state: tuple[str, ...] = (),
+    privileged_scale: float = 1.0,
 ) -> tuple[ServingInputTransform, OutputTransform]:
     """The serving transforms: training's InputTransform without augmentation, OutputTransform.
-    hidden_state: the run's data.hidden_state (state dims the model was trained without)."""
+    hidden_state: the run's data.hidden_state (state dims the model was trained without);
+    privileged_scale: its data.privileged_scale."""
     path = Path(tokenizer_path)
     if not path.is_file():
         raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
@@ -233,6 +235,7 @@ def build_transforms(
         ),
         augment=None,
         hidden_state=tuple(hidden_state),
+        privileged_scale=privileged_scale,
     )
     return ServingInputTransform(transform), OutputTransform(norm_stats)
 
@@ -267,7 +270,9 @@ def make_transforms_factory(
             norm_stats=stats_source, tokenizer=tok_source, name=cfg.name,
             privileged_state=cfg.data.privileged_state, hidden_state=cfg.data.hidden_state,
         )  # fmt: skip
-        input_t, output_t = build_transforms(stats, model, tok, cfg.data.hidden_state)
+        input_t, output_t = build_transforms(
+            stats, model, tok, cfg.data.hidden_state, cfg.data.privileged_scale
+        )
         sources["prompts_truncated"] = not input_t.transform.tokenizer.strict
         return input_t, output_t
 

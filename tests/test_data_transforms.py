@@ -185,6 +185,23 @@ def test_hidden_state_dims_never_reach_the_model_but_the_actions_stay_true():
         InputTransform(norm_stats=stats, hidden_state=("odometry",))
 
 
+def test_privileged_positions_fill_the_padding_in_units_of_the_scale():
+    rng = np.random.default_rng(7)
+    stats = _stats(rng)
+    raw = dict(_raw(rng), privileged=np.array([0.527, -0.148, 0.8], np.float32))
+    kw = dict(norm_stats=stats, image_size=(16, 16), pano_size=(8, 16))
+    metres = InputTransform(**kw)(raw)["observation"]["state"]
+    deci = InputTransform(**kw, privileged_scale=0.1)(raw)["observation"]["state"]
+    d = embodiment.STATE_DIM
+    assert np.allclose(metres[d : d + 3], raw["privileged"])
+    assert np.allclose(deci[d : d + 3], raw["privileged"] * 10)
+    # The robot's own state and everything past the positions are untouched.
+    assert np.array_equal(deci[:d], metres[:d]) and (deci[d + 3 :] == 0).all()
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="privileged_scale must be > 0"):
+            InputTransform(**kw, privileged_scale=bad)
+
+
 def test_augmented_transform_leaves_geometry_of_wrist_and_pano_alone():
     rng = np.random.default_rng(4)
     stats = _stats(rng)

@@ -309,3 +309,18 @@ def test_checkpoints_from_before_direction_tokens_load_as_they_were_trained():
     assert old.pano_token_directions is False
     new = model_config_from_meta({"config": {"model": dataclasses.asdict(support.MODEL)}})
     assert new == support.MODEL
+
+
+def test_a_run_serves_with_its_own_state_inputs(tokenizer, tmp_path):
+    # What the run's data config did to the state in training (hidden dims, the privileged
+    # positions' scale) is what the loaded policy does in serving.
+    base = support.train_config(tokenizer=tokenizer)
+    data = dataclasses.replace(base.data, hidden_state=("base_x",), privileged_scale=0.1)
+    run = support.write_checkpoint(
+        tmp_path / "run", dataclasses.replace(base, data=data),
+        support.random_params(support.MODEL), support.norm_stats(), step=1,
+    )  # fmt: skip
+    loaded = policies.load_policy(str(run))
+    assert loaded._input_transform.transform.hidden_state == ("base_x",)
+    assert loaded._input_transform.transform.privileged_scale == 0.1
+    assert loaded.metadata["hidden_state"] == ["base_x"]

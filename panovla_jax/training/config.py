@@ -33,6 +33,9 @@ class DataConfig:
     # Object positions (sim extra "privileged_state") in the state's padding dims: the
     # learning diagnostic; needs model.state_token to be read.
     privileged_state: bool = False
+    # Metres per input unit of those positions. At 1 a 3 cm error near the stop moves the
+    # input by 0.03 while the normalised state spans [-1, 1]; smaller values amplify it.
+    privileged_scale: float = 1.0
     # State dims (embodiment.STATE names, e.g. base_x,base_y,base_theta) the policy never sees,
     # in training and serving alike: the test of whether the odometry lets a policy follow the
     # episode's clock instead of the target (experiments/RESULTS.md).
