@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import configs
+from panovla_jax import embodiment
 from panovla_jax.models import panovla
 from panovla_jax.models.panovla import METHODS, ModelConfig, PanoVLAModel
 from panovla_jax.training.synthetic import SyntheticSource
@@ -109,6 +110,31 @@ def test_loss_is_the_reference_flow_matching_mse_over_real_dims_and_valid_steps(
     # Every step valid: a different (larger) set of terms.
     full = float(jax.jit(model.compute_loss)(params, rng, obs, actions))
     assert not np.isclose(full, loss)
+
+
+def test_the_base_loss_weight_scales_only_the_base_dims_terms():
+    cfg = dataclasses.replace(TINY, method="pi05")
+    model = PanoVLAModel(cfg)
+    params = model.init(jax.random.key(0), batch_size=2)
+    obs, actions = TINY.fake_observation(2), TINY.fake_actions(2)
+    rng = jax.random.key(5)
+    noise_rng, time_rng = jax.random.split(rng)
+    noise = jax.random.normal(noise_rng, actions.shape)
+    t = jax.random.beta(time_rng, 1.5, 1.0, (2,)) * 0.999 + 0.001
+    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
+    v = model.module.apply({"params": params}, obs, x_t, t)
+    err = np.asarray((v - (noise - actions)) ** 2)[..., : TINY.real_action_dim]
+    base = embodiment.ACTION.base
+    rest = err.copy()
+    rest[..., base] = 0
+    weighted = PanoVLAModel(dataclasses.replace(cfg, base_loss_weight=4.0))
+    loss = float(jax.jit(weighted.compute_loss)(params, rng, obs, actions))
+    # The base's terms count four times, over the same count of terms as the plain mean.
+    np.testing.assert_allclose(loss, (rest.sum() + 4 * err[..., base].sum()) / err.size, rtol=1e-5)
+    plain = float(jax.jit(model.compute_loss)(params, rng, obs, actions))
+    np.testing.assert_allclose(plain, err.mean(), rtol=1e-5)
+    with pytest.raises(ValueError, match="base_loss_weight must be > 0"):
+        dataclasses.replace(cfg, base_loss_weight=0.0)
 
 
 def test_the_auxiliary_panorama_loss_adds_its_weighted_error_and_needs_its_target():

@@ -118,6 +118,10 @@ class ModelConfig:
     # head_dim per layer (16 wide at the CPU size): too narrow a channel for the precision a
     # closed-loop approach needs (experiments/RESULTS.md). Off for the paper's models.
     state_to_actions: bool = False
+    # Weight of the base's three dims (embodiment.ACTION.base) in the flow loss, the rest 1.
+    # Of the 17 dims the base's are 3, yet a closed-loop stop off by centimetres decides the
+    # grasp (experiments/RESULTS.md). The paper's models: 1.
+    base_loss_weight: float = 1.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -136,6 +140,8 @@ class ModelConfig:
             )
         if self.pano_aux_dim and not self.uses_pano_expert:
             raise ValueError(f"pano_aux_dim needs a panorama expert; {self.method} has none")
+        if not (math.isfinite(self.base_loss_weight) and self.base_loss_weight > 0):
+            raise ValueError(f"base_loss_weight must be > 0, got {self.base_loss_weight}")
         if not 0 < self.real_action_dim <= self.action_dim:
             raise ValueError(
                 f"real_action_dim {self.real_action_dim} must be in 1..action_dim "
@@ -500,7 +506,11 @@ class PanoVLAModel:
         dim_mask = jnp.arange(cfg.action_dim) < cfg.real_action_dim  # [A]
         step_mask = jnp.ones(actions.shape[:2], bool) if action_mask is None else action_mask
         mask = (step_mask[:, :, None] & dim_mask[None, None, :]).astype(jnp.float32)
-        sq = jnp.square(v_t - u_t) * mask
+        weight = jnp.ones((cfg.action_dim,), jnp.float32)
+        if cfg.base_loss_weight != 1.0:
+            weight = weight.at[embodiment.ACTION.base].set(cfg.base_loss_weight)
+        sq = jnp.square(v_t - u_t) * mask * weight
+        # Normalised by the unweighted count, so that a weight of 1 is the plain mean.
         flow_loss = jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0)
         return flow_loss + cfg.pano_aux_weight * aux_loss
 
