@@ -90,29 +90,11 @@ def test_panorama_reaches_the_actions_exactly_for_panorama_methods(method_model)
     )
 
 
-def test_loss_is_the_reference_flow_matching_mse_over_real_dims_and_valid_steps():
-    model = PanoVLAModel(dataclasses.replace(TINY, method="pi05"))
-    params = model.init(jax.random.key(0), batch_size=2)
-    obs, actions = TINY.fake_observation(2), TINY.fake_actions(2)
-    mask = jnp.zeros((2, TINY.action_horizon), bool).at[0, :3].set(True).at[1, 5].set(True)
-    rng = jax.random.key(5)
-    loss = float(jax.jit(model.compute_loss)(params, rng, obs, actions, mask))
-
-    # The reference: t ~ Beta(1.5, 1)*0.999 + 0.001, x_t = t*noise + (1-t)*a, u = noise - a.
-    noise_rng, time_rng = jax.random.split(rng)
-    noise = jax.random.normal(noise_rng, actions.shape)
-    t = jax.random.beta(time_rng, 1.5, 1.0, (2,)) * 0.999 + 0.001
-    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
-    v = model.module.apply({"params": params}, obs, x_t, t)
-    err = np.asarray((v - (noise - actions)) ** 2)[..., : TINY.real_action_dim]
-    expected = err[np.asarray(mask)].mean()
-    np.testing.assert_allclose(loss, expected, rtol=1e-5)
-    # Every step valid: a different (larger) set of terms.
-    full = float(jax.jit(model.compute_loss)(params, rng, obs, actions))
-    assert not np.isclose(full, loss)
-
-
-def test_the_base_loss_weight_scales_only_the_base_dims_terms():
+@pytest.fixture(scope="module")
+def flow_reference():
+    """A tiny pi05, its inputs and loss rng, and the reference flow-matching squared errors
+    [b, H, 17] of that rng: t ~ Beta(1.5, 1)*0.999 + 0.001, x_t = t*noise + (1-t)*a,
+    u = noise - a."""
     cfg = dataclasses.replace(TINY, method="pi05")
     model = PanoVLAModel(cfg)
     params = model.init(jax.random.key(0), batch_size=2)
@@ -124,6 +106,22 @@ def test_the_base_loss_weight_scales_only_the_base_dims_terms():
     x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
     v = model.module.apply({"params": params}, obs, x_t, t)
     err = np.asarray((v - (noise - actions)) ** 2)[..., : TINY.real_action_dim]
+    return cfg, model, params, obs, actions, rng, err
+
+
+def test_loss_is_the_reference_flow_matching_mse_over_real_dims_and_valid_steps(flow_reference):
+    _, model, params, obs, actions, rng, err = flow_reference
+    mask = jnp.zeros((2, TINY.action_horizon), bool).at[0, :3].set(True).at[1, 5].set(True)
+    loss = float(jax.jit(model.compute_loss)(params, rng, obs, actions, mask))
+    np.testing.assert_allclose(loss, err[np.asarray(mask)].mean(), rtol=1e-5)
+    # Every step valid: a different (larger) set of terms.
+    full = float(jax.jit(model.compute_loss)(params, rng, obs, actions))
+    assert not np.isclose(full, loss)
+    np.testing.assert_allclose(full, err.mean(), rtol=1e-5)
+
+
+def test_the_base_loss_weight_scales_only_the_base_dims_terms(flow_reference):
+    cfg, _, params, obs, actions, rng, err = flow_reference
     base = embodiment.ACTION.base
     rest = err.copy()
     rest[..., base] = 0
@@ -131,8 +129,6 @@ def test_the_base_loss_weight_scales_only_the_base_dims_terms():
     loss = float(jax.jit(weighted.compute_loss)(params, rng, obs, actions))
     # The base's terms count four times, over the same count of terms as the plain mean.
     np.testing.assert_allclose(loss, (rest.sum() + 4 * err[..., base].sum()) / err.size, rtol=1e-5)
-    plain = float(jax.jit(model.compute_loss)(params, rng, obs, actions))
-    np.testing.assert_allclose(plain, err.mean(), rtol=1e-5)
     with pytest.raises(ValueError, match="base_loss_weight must be > 0"):
         dataclasses.replace(cfg, base_loss_weight=0.0)
 
