@@ -147,7 +147,10 @@ def _full(
     name = name or (method if task is None else f"{method}_{task}")
     return TrainConfig(
         name=name,
-        model=ModelConfig(method=method, pano_expert_variant=f"pano_{pano_size}"),
+        # flow_unroll: -3.8 ms at batch 1 on an H200 (BENCHMARKS.md, round 7), for a compile
+        # about 40 s longer: the serving path's winner. The CPU tiers keep the loop, whose
+        # compile the tests and the demo pay many times.
+        model=ModelConfig(method=method, pano_expert_variant=f"pano_{pano_size}", flow_unroll=True),
         data=DataConfig(dataset=f"data/{task}" if task else ""),
     )
 
