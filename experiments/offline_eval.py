@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from data_pipeline import Dataset
 from data_pipeline.manifest import DatasetError
+from data_pipeline.transforms import PRIVILEGED_EXTRA
 from experiments import policies
 from panovla_jax import embodiment
 
@@ -56,13 +57,31 @@ def queries(ds: Dataset, stride: int):
             yield entry, t
 
 
-def observation(frame: dict, instruction: str) -> dict:
-    return {
+def observation(frame: dict, instruction: str, privileged: bool = False) -> dict:
+    """The policy's input from a recorded frame; ``privileged`` adds the frame's recorded
+    object positions (the extra a privileged-state run trained on)."""
+    obs = {
         "images": {c: frame["images"][c] for c in embodiment.LOCAL_CAMERAS},
         "pano": frame["pano"],
         "state": frame["state"],
         "prompt": instruction,
     }
+    if privileged:
+        obs["privileged"] = frame["extras"][PRIVILEGED_EXTRA]
+    return obs
+
+
+def wants_privileged(policy, ds: Dataset) -> bool:
+    """Whether ``policy`` reads the privileged positions; refuses a dataset without them (a
+    privileged run queried without its input would see zeros and be scored as if blind)."""
+    if not policy.metadata.get("privileged_state"):
+        return False
+    if PRIVILEGED_EXTRA not in ds.features.get("extras", {}):
+        raise DatasetError(
+            f"{ds.root}: no {PRIVILEGED_EXTRA!r} extra, which the privileged-state policy "
+            f"{policy.metadata.get('config', '')!r} reads (collect the held-out data again)"
+        )
+    return True
 
 
 def compare(pred: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
@@ -109,6 +128,7 @@ def summarise(rows: list[dict], threshold: float) -> dict:
 def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold: float,
                         batch: int, progress: bool = True) -> dict:  # fmt: skip
     policy = policies.load_policy(checkpoint)
+    privileged = wants_privileged(policy, ds)
     horizon = policy.config.action_horizon
     plan = list(queries(ds, stride))
     actions = ds.lowdim()["action"]  # every frame's recorded action, [n, 17]
@@ -116,7 +136,7 @@ def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold:
     for lo in tqdm(range(0, len(plan), batch), desc=Path(checkpoint).name, disable=not progress):
         chunk = plan[lo : lo + batch]
         frames = [ds.frame(e["start"] + t) for e, t in chunk]
-        obs = [observation(f, e["instruction"]) for f, (e, _) in zip(frames, chunk)]
+        obs = [observation(f, e["instruction"], privileged) for f, (e, _) in zip(frames, chunk)]
         preds = policy.infer_batch(obs)["actions"]
         for (entry, t), pred in zip(chunk, preds):
             end = min(entry["length"], t + horizon)
@@ -149,7 +169,12 @@ def panorama_swap(policy, ds: Dataset, sides=("left", "right")) -> dict | None:
     if n == 0:
         return None
     pairs = list(zip(firsts[sides[0]][:n], firsts[sides[1]][:n]))
-    own = [observation(ds.frame(e["start"]), e["instruction"]) for pair in pairs for e in pair]
+    privileged = wants_privileged(policy, ds)
+    own = [
+        observation(ds.frame(e["start"]), e["instruction"], privileged)
+        for pair in pairs
+        for e in pair
+    ]
     swapped = []
     for i in range(0, len(own), 2):  # each pair's panoramas exchanged, everything else kept
         swapped += [dict(own[i], pano=own[i + 1]["pano"]), dict(own[i + 1], pano=own[i]["pano"])]

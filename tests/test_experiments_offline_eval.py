@@ -109,3 +109,45 @@ def test_the_panorama_swap_moves_only_a_policy_that_reads_the_panorama(tmp_path)
     assert results["panovla"]["omega_change"] > 1e-4
     assert results["pi05"]["omega_change"] == 0.0 and results["pi05"]["flip_rate"] == 0.0
     assert results["pi05"]["expert_omega"] > 0
+
+
+def test_a_privileged_run_is_queried_with_the_recorded_positions_or_refused(tmp_path, capsys):
+    import dataclasses
+
+    import jax
+
+    from data_pipeline.transforms import PRIVILEGED_EXTRA
+
+    rng = np.random.default_rng(4)
+    eps = [synthetic_episode(rng, num_frames=6, image_size=(36, 28), pano_height=20)
+           for _ in range(2)]  # fmt: skip
+    roots = {}
+    for name, scale in (("recorded", 1.0), ("zeroed", 0.0), ("without", None)):
+        roots[name] = tmp_path / name
+        with DatasetWriter(roots[name]) as w:
+            for i, ep in enumerate(eps):
+                if scale is not None:
+                    pos = np.random.default_rng(i).uniform(-1, 1, (6, 6)).astype(np.float32)
+                    ep = dataclasses.replace(ep, extras={PRIVILEGED_EXTRA: scale * pos})
+                w.add_episode(ep)
+    cfg = support.train_config(
+        dataclasses.replace(support.MODEL, state_token=True), support.make_tokenizer(tmp_path)
+    )
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, privileged_state=True))
+    # weights 4x the helper's 0.05, so that the state token moves the actions visibly
+    params = jax.tree.map(lambda x: 4 * x, support.random_params(cfg.model))
+    run = support.write_checkpoint(tmp_path / "run", cfg, params, support.norm_stats())
+    rmse = {}
+    for name in ("recorded", "zeroed"):
+        r = offline_eval.evaluate_checkpoint(
+            str(run), offline_eval.Dataset(roots[name]), stride=2, threshold=0.2, batch=8,
+            progress=False,
+        )  # fmt: skip
+        rmse[name] = r["overall"]["arm_rmse"]
+    # The positions reach the model: with them zeroed (what a blind query would feed) the
+    # chunks change.
+    assert abs(rmse["recorded"] - rmse["zeroed"]) > 1e-6
+    argv = ["--checkpoint", str(run), "--data", str(roots["without"]), "--no-progress"]
+    assert offline_eval.main([*argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and PRIVILEGED_EXTRA in err and "without" in err
