@@ -54,7 +54,7 @@ from panovla_jax.models.tokenizer import (
     format_prompt,
     train_tiny_sentencepiece,
 )
-from panovla_jax.policy import Policy
+from panovla_jax.policy import ObservationError, Policy
 from panovla_jax.policy import load_policy as load_policy_with
 from panovla_jax.training.config import TrainConfig
 
@@ -189,17 +189,27 @@ class ServingInputTransform:
     reads, is ``"instruction"``: this is the one place the name changes.
     """
 
-    def __init__(self, transform: InputTransform):
+    def __init__(self, transform: InputTransform, privileged: bool = False):
         self.transform = transform
+        # The run read the objects' positions (data.privileged_state): without them it would
+        # see zeros in their dims and act as if blind, so their absence is refused; a run
+        # trained without them never learned those dims, so positions sent to it are dropped.
+        self.privileged = privileged
 
     def __call__(self, raw: dict) -> dict:
+        privileged = raw.get("privileged") if self.privileged else None
+        if self.privileged and privileged is None:
+            raise ObservationError(
+                "'privileged' is missing: this policy was trained with data.privileged_state "
+                "(the objects' positions in the base frame, metres) and cannot act without it"
+            )
         sample = self.transform(
             {
                 "images": raw["images"],
                 "pano": raw["pano"],
                 "state": raw["state"],
                 "instruction": raw["prompt"],
-                "privileged": raw.get("privileged"),
+                "privileged": privileged,
             }
         )
         return sample["observation"]
@@ -211,10 +221,11 @@ def build_transforms(
     tokenizer_path: str | Path,
     hidden_state: tuple[str, ...] = (),
     privileged_scale: float = 1.0,
+    privileged: bool = False,
 ) -> tuple[ServingInputTransform, OutputTransform]:
     """The serving transforms: training's InputTransform without augmentation, OutputTransform.
     hidden_state: the run's data.hidden_state (state dims the model was trained without);
-    privileged_scale: its data.privileged_scale."""
+    privileged_scale and privileged: its data.privileged_scale and data.privileged_state."""
     path = Path(tokenizer_path)
     if not path.is_file():
         raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
@@ -237,7 +248,7 @@ def build_transforms(
         hidden_state=tuple(hidden_state),
         privileged_scale=privileged_scale,
     )
-    return ServingInputTransform(transform), OutputTransform(norm_stats)
+    return ServingInputTransform(transform, privileged), OutputTransform(norm_stats)
 
 
 def prompts_can_fit(tokenizer: PromptTokenizer, max_len: int) -> bool:
@@ -271,8 +282,9 @@ def make_transforms_factory(
             privileged_state=cfg.data.privileged_state, hidden_state=cfg.data.hidden_state,
         )  # fmt: skip
         input_t, output_t = build_transforms(
-            stats, model, tok, cfg.data.hidden_state, cfg.data.privileged_scale
-        )
+            stats, model, tok, cfg.data.hidden_state, cfg.data.privileged_scale,
+            cfg.data.privileged_state,
+        )  # fmt: skip
         sources["prompts_truncated"] = not input_t.transform.tokenizer.strict
         return input_t, output_t
 

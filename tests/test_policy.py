@@ -324,3 +324,30 @@ def test_a_run_serves_with_its_own_state_inputs(tokenizer, tmp_path):
     assert loaded._input_transform.transform.hidden_state == ("base_x",)
     assert loaded._input_transform.transform.privileged_scale == 0.1
     assert loaded.metadata["hidden_state"] == ["base_x"]
+
+
+def test_a_privileged_run_refuses_an_observation_without_its_positions(tokenizer, tmp_path):
+    # A privileged-state run fed no positions would see zeros there and act as if blind;
+    # a run trained without them never learned those dims, so positions sent to it change
+    # nothing.
+    base = support.train_config(
+        dataclasses.replace(support.MODEL, state_token=True), tokenizer=tokenizer
+    )
+    runs = {}
+    for name, privileged in (("privileged", True), ("plain", False)):
+        cfg = dataclasses.replace(
+            base, data=dataclasses.replace(base.data, privileged_state=privileged)
+        )
+        runs[name] = policies.load_policy(
+            str(support.write_checkpoint(
+                tmp_path / name, cfg, support.random_params(cfg.model), support.norm_stats()
+            ))
+        )  # fmt: skip
+    obs = support.raw_observation(0)
+    pos = {**obs, "privileged": np.array([0.5, -0.2, 0.7, 0.1, 0.3, 0.7], np.float32)}
+    with pytest.raises(ObservationError, match="'privileged' is missing"):
+        runs["privileged"].infer(obs)
+    assert np.isfinite(runs["privileged"].infer(pos)["actions"]).all()
+    np.testing.assert_array_equal(
+        runs["plain"].infer(pos)["actions"], runs["plain"].infer(obs)["actions"]
+    )
