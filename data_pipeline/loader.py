@@ -254,6 +254,7 @@ def make_loader(
     pano_target: bool = False,
     hidden_state: tuple[str, ...] = (),
     privileged_scale: float = 1.0,
+    hidden_cameras: tuple[str, ...] = (),
 ) -> Loader:
     """Batches of one JAX process's shard of a dataset (see the module docstring).
 
@@ -269,6 +270,7 @@ def make_loader(
     batch["pano_target"] = the same extra [B, p] (ModelConfig.pano_aux_dim's target).
     hidden_state: state dim names the model never sees (InputTransform.hidden_state).
     privileged_scale: metres per input unit of the privileged positions.
+    hidden_cameras: local camera names the model never sees (InputTransform.hidden_cameras).
     """
     root = Path(dataset_root)
     if batch_size < 1:
@@ -296,6 +298,7 @@ def make_loader(
         augment=AugmentConfig() if augment else None,
         hidden_state=tuple(hidden_state),
         privileged_scale=privileged_scale,
+        hidden_cameras=tuple(hidden_cameras),
     )
     source = FrameSource(
         root,
@@ -444,5 +447,6 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         pano_target=aux_dim > 0,
         hidden_state=tuple(getattr(data, "hidden_state", ())),
         privileged_scale=getattr(data, "privileged_scale", 1.0),
+        hidden_cameras=tuple(getattr(data, "hidden_cameras", ())),
     )
     return loader, norm_stats

@@ -300,6 +300,9 @@ class InputTransform:
     # prompt and the continuous state alike. The relative actions still use the true state.
     hidden_state: tuple[str, ...] = ()
     privileged_scale: float = 1.0  # metres per input unit of "privileged" (DataConfig's)
+    # Local cameras (embodiment.LOCAL_CAMERAS names) the model never sees: filled and masked
+    # as a camera that was not recorded, whatever the frame holds.
+    hidden_cameras: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not (np.isfinite(self.privileged_scale) and self.privileged_scale > 0):
@@ -309,6 +312,12 @@ class InputTransform:
             raise ValueError(
                 f"hidden_state: {unknown} are not state dims; the names are "
                 f"{list(embodiment.STATE.names)}"
+            )
+        unknown = [c for c in self.hidden_cameras if c not in embodiment.LOCAL_CAMERAS]
+        if unknown:
+            raise ValueError(
+                f"hidden_cameras: {unknown} are not local cameras; the names are "
+                f"{list(embodiment.LOCAL_CAMERAS)}"
             )
         h, w = self.pano_size
         if w != 2 * h:
@@ -332,7 +341,7 @@ class InputTransform:
 
         images, masks = {}, {}
         for cam in embodiment.LOCAL_CAMERAS:
-            img = raw["images"].get(cam)
+            img = None if cam in self.hidden_cameras else raw["images"].get(cam)
             if img is None:
                 images[cam] = np.full(self.image_size + (3,), -1.0, np.float32)
                 masks[cam] = np.bool_(False)

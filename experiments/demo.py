@@ -45,6 +45,10 @@ def main(argv=None) -> int:
     p.add_argument(
         "--trials", type=int, default=None, help="per setting (default: the paper's 15 per task)"
     )
+    p.add_argument(
+        "--override", action="append", default=[], metavar="FIELD=VALUE",
+        help="a training config override after the demo's own (repeatable)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     out = Path(args.out)
     if out.exists():
@@ -68,7 +72,7 @@ def main(argv=None) -> int:
         ["--config", f"cpu_pi05_{TASK}", "--no-progress", f"data.dataset={data}",
          "data.privileged_state=true", "batch_size_per_device=16", f"num_train_steps={args.steps}",
          f"optimizer.decay_steps={args.steps}", f"save_every={args.steps}", "log_every=500",
-         f"checkpoint_dir={out / 'train'}", "overwrite=true"]
+         f"checkpoint_dir={out / 'train'}", "overwrite=true", *args.override]
     )  # fmt: skip
     if rc:
         return rc

@@ -222,10 +222,12 @@ def build_transforms(
     hidden_state: tuple[str, ...] = (),
     privileged_scale: float = 1.0,
     privileged: bool = False,
+    hidden_cameras: tuple[str, ...] = (),
 ) -> tuple[ServingInputTransform, OutputTransform]:
     """The serving transforms: training's InputTransform without augmentation, OutputTransform.
     hidden_state: the run's data.hidden_state (state dims the model was trained without);
-    privileged_scale and privileged: its data.privileged_scale and data.privileged_state."""
+    privileged_scale and privileged: its data.privileged_scale and data.privileged_state;
+    hidden_cameras: its data.hidden_cameras."""
     path = Path(tokenizer_path)
     if not path.is_file():
         raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
@@ -247,6 +249,7 @@ def build_transforms(
         augment=None,
         hidden_state=tuple(hidden_state),
         privileged_scale=privileged_scale,
+        hidden_cameras=tuple(hidden_cameras),
     )
     return ServingInputTransform(transform, privileged), OutputTransform(norm_stats)
 
@@ -280,10 +283,11 @@ def make_transforms_factory(
         sources.update(
             norm_stats=stats_source, tokenizer=tok_source, name=cfg.name,
             privileged_state=cfg.data.privileged_state, hidden_state=cfg.data.hidden_state,
+            hidden_cameras=cfg.data.hidden_cameras,
         )  # fmt: skip
         input_t, output_t = build_transforms(
             stats, model, tok, cfg.data.hidden_state, cfg.data.privileged_scale,
-            cfg.data.privileged_state,
+            cfg.data.privileged_state, cfg.data.hidden_cameras,
         )  # fmt: skip
         sources["prompts_truncated"] = not input_t.transform.tokenizer.strict
         return input_t, output_t
@@ -318,6 +322,7 @@ def load_policy(
         # A diagnostic policy that reads the simulator's object positions ("privileged").
         privileged_state=factory.sources["privileged_state"],
         hidden_state=list(factory.sources["hidden_state"]),
+        hidden_cameras=list(factory.sources["hidden_cameras"]),
         # True only for a model too short for any prompt with its state (see prompts_can_fit).
         prompts_truncated=factory.sources["prompts_truncated"],
     )

@@ -185,6 +185,28 @@ def test_hidden_state_dims_never_reach_the_model_but_the_actions_stay_true():
         InputTransform(norm_stats=stats, hidden_state=("odometry",))
 
 
+def test_hidden_cameras_reach_the_model_as_missing_views_whatever_they_show():
+    rng = np.random.default_rng(8)
+    stats = _stats(rng)
+    hidden = ("front", "right_wrist")
+    tf = InputTransform(norm_stats=stats, image_size=(16, 16), pano_size=(8, 16),
+                        hidden_cameras=hidden)  # fmt: skip
+    raw = _raw(rng)
+    other = dict(raw, images={c: 255 - v for c, v in raw["images"].items()})
+    a, b = tf(raw)["observation"], tf(other)["observation"]
+    for cam in hidden:
+        # Masked out of attention and filled as a camera that was never recorded.
+        assert not a["image_masks"][cam]
+        assert (a["images"][cam] == -1).all() and (b["images"][cam] == -1).all()
+    # The visible wrist view is the plain transform's.
+    plain = InputTransform(norm_stats=stats, image_size=(16, 16), pano_size=(8, 16))(raw)
+    assert a["image_masks"]["left_wrist"]
+    assert np.array_equal(a["images"]["left_wrist"], plain["observation"]["images"]["left_wrist"])
+    assert not np.array_equal(a["images"]["left_wrist"], b["images"]["left_wrist"])
+    with pytest.raises(ValueError, match="'wrist'.*not local cameras"):
+        InputTransform(norm_stats=stats, hidden_cameras=("wrist",))
+
+
 def test_privileged_positions_fill_the_padding_in_units_of_the_scale():
     rng = np.random.default_rng(7)
     stats = _stats(rng)

@@ -315,7 +315,9 @@ def test_a_run_serves_with_its_own_state_inputs(tokenizer, tmp_path):
     # What the run's data config did to the state in training (hidden dims, the privileged
     # positions' scale) is what the loaded policy does in serving.
     base = support.train_config(tokenizer=tokenizer)
-    data = dataclasses.replace(base.data, hidden_state=("base_x",), privileged_scale=0.1)
+    data = dataclasses.replace(
+        base.data, hidden_state=("base_x",), privileged_scale=0.1, hidden_cameras=("front",)
+    )
     run = support.write_checkpoint(
         tmp_path / "run", dataclasses.replace(base, data=data),
         support.random_params(support.MODEL), support.norm_stats(), step=1,
@@ -323,7 +325,9 @@ def test_a_run_serves_with_its_own_state_inputs(tokenizer, tmp_path):
     loaded = policies.load_policy(str(run))
     assert loaded._input_transform.transform.hidden_state == ("base_x",)
     assert loaded._input_transform.transform.privileged_scale == 0.1
+    assert loaded._input_transform.transform.hidden_cameras == ("front",)
     assert loaded.metadata["hidden_state"] == ["base_x"]
+    assert loaded.metadata["hidden_cameras"] == ["front"]
 
 
 def test_a_privileged_run_refuses_an_observation_without_its_positions(tokenizer, tmp_path):

@@ -40,6 +40,10 @@ class DataConfig:
     # in training and serving alike: the test of whether the odometry lets a policy follow the
     # episode's clock instead of the target (experiments/RESULTS.md).
     hidden_state: tuple[str, ...] = ()
+    # Local cameras (embodiment.LOCAL_CAMERAS names) the policy never sees, in training and
+    # serving alike; all three with privileged_state is the state-only learner, whose only
+    # input that changes while the base drives is the target's position.
+    hidden_cameras: tuple[str, ...] = ()
     # Each episode's first `early_frames` frames appear `early_repeat` times per epoch (the
     # first decision, e.g. Move Pen's turn, is a few frames of each episode; 0 / 1: uniform).
     early_frames: int = 0
