@@ -115,6 +115,8 @@ def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
         (["--config", "debug", "num_train_steps=many"], "num_train_steps: expected int"),
         (["--config", "debug", "model.method=pi7"], "unknown method 'pi7'"),
         (["--config", "debug", "seed"], "not of the form field=value"),
+        (["--config", "debug", "data.hidden_cameras=wrist"], "['wrist'] are not among the names"),
+        (["--config", "debug", "data.hidden_state=odometry"], "['odometry'] are not among"),
     ],
 )
 def test_config_errors_are_messages_not_tracebacks(argv, message, capsys):

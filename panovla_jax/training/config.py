@@ -10,6 +10,7 @@ import dataclasses
 import json
 import typing
 
+from panovla_jax import embodiment
 from panovla_jax.models.panovla import ModelConfig
 from panovla_jax.training.freeze import NAMED_FILTERS
 from panovla_jax.training.optimizer import OptimizerConfig
@@ -48,6 +49,16 @@ class DataConfig:
     # first decision, e.g. Move Pen's turn, is a few frames of each episode; 0 / 1: uniform).
     early_frames: int = 0
     early_repeat: int = 1
+
+    def __post_init__(self):
+        # Checked here, so that a misspelt name is a config error before a run starts.
+        for field, names in (
+            ("hidden_state", embodiment.STATE.names),
+            ("hidden_cameras", embodiment.LOCAL_CAMERAS),
+        ):
+            unknown = [n for n in getattr(self, field) if n not in names]
+            if unknown:
+                raise ValueError(f"{unknown} are not among the names {list(names)}")
 
 
 @dataclasses.dataclass(frozen=True)
