@@ -3,7 +3,8 @@
 # (about 5 minutes on an H100 with an empty compilation cache):
 #   - serving: one openpi-protocol client over loopback beside in-process sample_actions;
 #   - closed-loop evaluation throughput: env-steps/s of batched MJX envs driven by the
-#     full-size policy, split into policy, physics and rendering time, at two batch sizes.
+#     full-size policy, split into policy, physics and rendering time, at two batch sizes; two
+#     batches each, so that the second (`timing.warm` in results.json) is free of compiles.
 #
 #   bash experiments/gpu_wheels.sh                     (here, once: the wheels the image lacks)
 #   bash experiments/bench_gpu_system.sh [RESULTS_DIR] (there, after installing them)
@@ -19,6 +20,6 @@ python3 -m experiments.bench_serving --config panovla --requests 100 --warmup 5 
 for envs in 16 64; do
   echo "### closed-loop evaluation throughput, full-size panovla, $envs envs"
   python3 -m experiments.evaluate --config panovla --task move_pen --setting left \
-    --trials "$envs" --envs "$envs" --max-steps 96 --steps-per-chunk 8 --video-envs 0 \
+    --trials "$((2 * envs))" --envs "$envs" --max-steps 96 --steps-per-chunk 8 --video-envs 0 \
     --out "$R/eval_envs$envs"
 done

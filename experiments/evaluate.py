@@ -105,6 +105,9 @@ def evaluate_policy(
     stage_names = get_task(task).stages
     completed, groups, frames = [], [], []
     timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
+    # The same split over every batch but each setting's first, which pays the compiles of the
+    # policy and of a new env batch: the steady rate of a long evaluation.
+    warm = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
     for setting in settings:
         n = trials[setting] if isinstance(trials, dict) else trials  # this setting's trials
         loop = closed_loop(task, min(envs, n), setting, max_steps, cfg.image_size[0],
@@ -128,10 +131,11 @@ def evaluate_policy(
                 )
             frames = frames or res.frames
             setting_stages.append(res.stages)
-            timing["policy_s"] += res.policy_s
-            timing["sim_s"] += res.sim_s
-            timing["render_s"] += res.render_s
-            timing["env_steps"] += res.steps * loop.num_envs
+            for split in (timing, warm) if b else (timing,):
+                split["policy_s"] += res.policy_s
+                split["sim_s"] += res.sim_s
+                split["render_s"] += res.render_s
+                split["env_steps"] += res.steps * loop.num_envs
         completed.append(np.concatenate(setting_stages)[:n])
         groups += [setting] * len(completed[-1])
     # Pooled over every trial of every setting exactly as sim.metrics defines it ("all").
@@ -143,7 +147,7 @@ def evaluate_policy(
         "task": task,
         "overall": overall.to_dict(),
         "settings": {s: r.to_dict() for s, r in by_setting.items()},
-        "timing": timing,
+        "timing": {**timing, "warm": warm} if warm["env_steps"] else timing,
         "frames": frames,
     }
 
@@ -351,9 +355,10 @@ def run(args) -> list[dict]:
                 r["layouts_from"] = str(args.layouts_from)
             r["sampler"] = {"num_steps": policy.num_steps, "noise_scale": policy.noise_scale}
             r["execution"] = {"steps_per_chunk": args.steps_per_chunk, "ensemble": args.ensemble}
-            t = r["timing"]
-            busy = t["policy_s"] + t["sim_s"] + t["render_s"]
-            t["env_steps_per_s"] = t["env_steps"] / max(busy, 1e-9)
+            for t in (r["timing"], r["timing"].get("warm")):
+                if t is not None:
+                    busy = t["policy_s"] + t["sim_s"] + t["render_s"]
+                    t["env_steps_per_s"] = t["env_steps"] / max(busy, 1e-9)
             task_results.append(r)
         frames = next((r["frames"] for r in task_results if r["frames"]), [])
         if frames:
@@ -440,6 +445,13 @@ def main(argv=None) -> int:
             f"{Path(r['checkpoint']).name}: {t['env_steps']} env-steps, policy {t['policy_s']:.1f}"
             f" s, sim {t['sim_s']:.1f} s, render {t['render_s']:.1f} s"
         )
+        if "warm" in t:
+            w = t["warm"]
+            print(
+                f"  after each setting's first batch (compiled): {w['env_steps']} env-steps,"
+                f" {w['env_steps_per_s']:.1f}/s; policy {w['policy_s']:.1f} s, sim"
+                f" {w['sim_s']:.1f} s, render {w['render_s']:.1f} s"
+            )
     print(f"wrote {args.out}/results.json, results.md, stages_<task>.png, rollouts_<task>.mp4")
     return 0
 

@@ -26,24 +26,24 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
-# The heaviest files first (seconds summed over a file's tests, 2-core VM with a training run
-# beside it, 2026-12-18; the order is what counts).
+# The heaviest files first, ordered by the slowest-test report of `make test` on the 2-core VM
+# (2026-12-23); the order is what counts. The single longest test (the batched MJX env, 72 s)
+# goes first so that no worker starts it last.
 # `--dist loadfile` gives each worker a whole file at a time, in collection order once xdist's
 # reorder by test count is off (the Makefile's --no-loadscope-reorder): longest first keeps the
 # two workers' last files short, instead of one worker finishing minutes after the other.
 HEAVIEST_FILES = (
-    "test_models_panovla.py",  # 248
-    "test_training.py",  # 150
-    "test_experiments_evaluate.py",  # 148
-    "test_experiments_train.py",  # 144
-    "test_privileged_learning.py",  # 109
-    "test_models_fast_paths.py",  # 104
-    "test_sim_env.py",  # 89
-    "test_sim_experts.py",  # 73
-    "test_experiments_run_robot.py",  # 72
-    "test_sim_render.py",  # 70
-    "test_experiments_pretrain_pano.py",  # 68
-    "test_sim_replay.py",  # 43
+    "test_sim_env.py",
+    "test_models_panovla.py",
+    "test_experiments_train.py",
+    "test_models_fast_paths.py",
+    "test_training.py",
+    "test_experiments_evaluate.py",
+    "test_sim_experts.py",
+    "test_experiments_run_robot.py",
+    "test_sim_render.py",
+    "test_experiments_offline_eval.py",
+    "test_sim_replay.py",
 )
 
 

@@ -6,6 +6,7 @@ import pytest
 from experiments import aot_memory
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_fsdp_halves_per_device_params_and_xla_sees_the_shards():
     r = aot_memory.run_one("debug", ["fsdp_min_bytes=0"], batch=2, n=2, fsdp=2, timeout=100)

@@ -31,7 +31,7 @@ def tiny_run(tmp_path_factory):
 def test_evaluate_two_trials_writes_table_json_plot_and_video(tiny_run, tmp_path, capsys):
     out = tmp_path / "eval"
     flags = "--task move_pen --setting left --trials 2 --envs 2 --max-steps 12"
-    flags += " --steps-per-chunk 6 --video-envs 2 --backend mjx"
+    flags += " --steps-per-chunk 6 --video-envs 2 --backend twin"
     rc = evaluate.main(["--checkpoint", str(tiny_run), "--out", str(out), *flags.split()])
     assert rc == 0
     results = json.loads((out / "results.json").read_text())
@@ -62,19 +62,25 @@ def test_evaluate_rejects_unknown_setting_and_missing_checkpoint(tiny_run, tmp_p
     assert not Path(tmp_path / "o" / "results.json").exists()
 
 
+@pytest.mark.slow  # the batched MJX path of the evaluator; its compile takes a minute here
 @pytest.mark.timeout(400)
 def test_evaluate_a_config_with_fresh_weights_reports_the_time_split(tmp_path):
     out = tmp_path / "eval"
-    # The env batch of the checkpoint test above: its compiled simulator is reused.
-    flags = "--task move_pen --setting left --trials 2 --envs 2 --max-steps 12"
+    # Two batches of two envs: the second, compiled by the first, is timed apart as well.
+    flags = "--task move_pen --setting left --trials 4 --envs 2 --max-steps 12"
     flags += " --steps-per-chunk 6 --video-envs 0 --backend mjx"
     assert evaluate.main(["--config", "debug", "--out", str(out), *flags.split()]) == 0
     (r,) = json.loads((out / "results.json").read_text())
     assert r["checkpoint"] == "random:debug" and r["method"] == "panovla"
     t = r["timing"]
-    assert t["env_steps"] == 2 * 12 and t["policy_s"] > 0 and t["sim_s"] > 0
+    assert t["env_steps"] == 4 * 12 and t["policy_s"] > 0 and t["sim_s"] > 0
     busy = t["policy_s"] + t["sim_s"] + t["render_s"]
-    assert t["env_steps_per_s"] == pytest.approx(2 * 12 / busy)
+    assert t["env_steps_per_s"] == pytest.approx(4 * 12 / busy)
+    w = t["warm"]
+    assert w["env_steps"] == 2 * 12 and 0 < w["policy_s"] < t["policy_s"]
+    assert w["env_steps_per_s"] == pytest.approx(
+        2 * 12 / (w["policy_s"] + w["sim_s"] + w["render_s"])
+    )
 
 
 def test_evaluate_config_errors_are_messages(tmp_path, capsys):

@@ -109,6 +109,7 @@ def _pretrain(dataset, out, steps, *extra):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_an_interrupted_pretraining_resumes_where_it_stopped(dataset, tmp_path, capsys):
     assert _pretrain(dataset, tmp_path / "whole", 8) == 0

@@ -4,6 +4,7 @@ named."""
 import json
 
 import numpy as np
+import pytest
 
 from data_pipeline import DatasetWriter
 from data_pipeline.synthetic import synthetic_episode
@@ -25,6 +26,7 @@ def _dataset(root, rng, per_setting):
                 w.add_episode(ep)
 
 
+@pytest.mark.slow
 def test_the_probe_reads_a_setting_the_panorama_shows(tmp_path, capsys):
     rng = np.random.default_rng(0)
     _dataset(tmp_path / "train", rng, 6)
@@ -80,6 +82,7 @@ def test_a_frozen_pretrained_encoder_is_probed_as_saved(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_a_mean_of_tokens_without_directions_cannot_tell_where_the_marker_is(tmp_path):
     # The same marker at three longitudes gives three token sets that differ only in order; a
     # readout that ignores order (the mean) is at chance on held-out frames, and the choice of

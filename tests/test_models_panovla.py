@@ -160,6 +160,7 @@ def test_the_auxiliary_panorama_loss_adds_its_weighted_error_and_needs_its_targe
         dataclasses.replace(TINY, method="pi05", pano_aux_dim=6)
 
 
+@pytest.mark.slow
 def test_flow_matching_overfits_a_fixed_batch():
     import optax
 

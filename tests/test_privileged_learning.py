@@ -16,6 +16,7 @@ from panovla_jax import embodiment
 from sim.twin_rollout import TwinClosedLoop
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_privileged_policy_fits_and_its_first_chunk_follows_the_expert(tmp_path):
     data = tmp_path / "data"

@@ -114,7 +114,9 @@ def test_rig_cameras_read_and_refuse_stale_frames(tmp_path):
         for name, c in colours.items()
     }
     rig = RigCameras(pano, local, max_age=5.0)
-    assert wait_until(lambda: all(c.grabber.latest() is not None for c in local.values()))
+    # Every grabber, the panorama's too: under load its first frame can come after the others'.
+    grabbers = [*pano.grabbers, *(c.grabber for c in local.values())]
+    assert wait_until(lambda: all(g.latest() is not None for g in grabbers), timeout=10.0)
     frames = rig.read()
     assert set(frames) == set(embodiment.LOCAL_CAMERAS) | {embodiment.PANO_CAMERA}
     assert frames["pano"].shape == (16, 32, 3)

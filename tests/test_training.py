@@ -66,6 +66,7 @@ def test_frozen_params_stay_trainable_ones_move_and_optimizer_holds_only_trainab
     assert jax.tree.structure(mu) == jax.tree.structure(state.trainable)
 
 
+@pytest.mark.slow
 def test_kill_and_resume_reproduces_the_uninterrupted_losses(tmp_path):
     whole = train.run(_cfg(tmp_path / "a"), progress=False)["losses"]
     first = train.run(_cfg(tmp_path / "b"), progress=False, max_steps=3)["losses"]
@@ -168,6 +169,7 @@ SHARDING_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(400)
 def test_one_step_on_a_data_fsdp_mesh_of_8_cpu_devices_matches_one_device():
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8"

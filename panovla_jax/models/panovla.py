@@ -461,7 +461,10 @@ class PanoVLAModel:
         actions = self.config.fake_actions(batch_size)
         time = jnp.full((batch_size,), 0.5)
         aux = bool(self.config.pano_aux_dim)  # the head's parameters exist only if it runs
-        return self.module.init(rng, obs, actions, time, return_pano_aux=aux)["params"]
+        # Jitted: flax's init runs the whole forward pass, which op by op takes 2-3x as long
+        # as compiling it once (tiny models on a CPU); inside another jit it is inlined.
+        init = jax.jit(lambda r, o, a, t: self.module.init(r, o, a, t, return_pano_aux=aux))
+        return init(rng, obs, actions, time)["params"]
 
     def param_shapes(self) -> dict:
         """Parameter shapes without allocating (jax.ShapeDtypeStruct leaves)."""
