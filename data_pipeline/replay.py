@@ -66,6 +66,13 @@ def episodes_by_setting(
     return picked
 
 
+def executed_actions(episode: Episode) -> np.ndarray:
+    """The absolute actions [T, 17] float32 the simulator executed in a recorded episode: the
+    :data:`EXECUTED_ACTION_EXTRA` where the episode has them (DART noise, detours), else its
+    action labels."""
+    return np.asarray(episode.extras.get(EXECUTED_ACTION_EXTRA, episode.action), np.float32)
+
+
 def _key_of(extras: dict, where: str, per_frame: bool) -> np.ndarray:
     keys = extras.get(RESET_KEY_EXTRA)
     if keys is None:
@@ -100,9 +107,7 @@ class ReplayPolicy:
             raise ValueError("ReplayPolicy needs at least one episode")
         if not 1 <= steps_per_chunk <= horizon:
             raise ValueError(f"steps_per_chunk must be in [1, {horizon}], got {steps_per_chunk}")
-        self.actions = [
-            np.asarray(e.extras.get(EXECUTED_ACTION_EXTRA, e.action), np.float32) for e in episodes
-        ]
+        self.actions = [executed_actions(e) for e in episodes]
         self.norm_stats = norm_stats
         self.horizon = horizon
         self.steps_per_chunk = steps_per_chunk

@@ -3,12 +3,13 @@
   python -m experiments.pixel_coverage --data DIR --task move_pen --per-setting 3 \\
       --sizes 28,56,112 --pano-heights 16,32,64 --every 8 --out FILE.json
 
-A policy can only steer by an object its cameras resolve. This replays recorded episodes in the
-plain-MuJoCo twin (their executed actions from their reset keys, as `evaluate --replay` does),
-renders every ``every``-th control step at each (local side, ERP height) pair, and counts the
-pixels whose segmentation class is each of ``--classes``. It prints, per setting, camera and
-size, the share of the sampled frames where the class covers at least one pixel and the median
-cover over the frames where it does; the JSON keeps every count.
+A policy can only steer by an object its cameras resolve. This steps recorded episodes' executed
+actions open loop in the plain-MuJoCo twin from their reset keys (the replay `evaluate --replay`
+shows to reproduce the expert), renders every ``every``-th control step at each (local side, ERP
+height) pair, and counts the pixels whose segmentation class is each of ``--classes``. It
+prints, per setting, camera and size, the share of the sampled frames where the class covers at
+least one pixel, the median cover over the frames where it does, and the median over episodes
+of the cover at frame 0; the JSON keeps every count.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 
 from data_pipeline import Dataset
 from data_pipeline.manifest import DatasetError
-from data_pipeline.replay import EXECUTED_ACTION_EXTRA, episodes_by_setting, reset_key_data
+from data_pipeline.replay import episodes_by_setting, executed_actions, reset_key_data
 from panovla_jax import embodiment
 from sim.cameras import frame_poses
 from sim.env import MujocoEnv, make_renderer
@@ -66,8 +67,9 @@ def parse_args(argv):
 
 
 def count_pixels(data, task: str, per_setting: int, sizes, pano_heights, every, classes):
-    """{setting: {camera@size: {class: [pixel count per sampled frame]}}} over the first
-    ``per_setting`` episodes of each setting, replayed open loop in the twin."""
+    """({setting: {camera@size: {class: [pixel count per sampled frame]}}}, the same of the
+    counts at frame 0, one per episode) over the first ``per_setting`` episodes of each
+    setting, replayed open loop in the twin."""
     ds = Dataset(data)
     settings = list(get_task(task).settings)
     picked = episodes_by_setting(ds, task, settings, per_setting)
@@ -79,13 +81,14 @@ def count_pixels(data, task: str, per_setting: int, sizes, pano_heights, every, 
     ]
     ids = {c: SEG_CLASSES.index(c) for c in classes}
     counts: dict = {}
+    first: dict = {}
     for setting, idx in picked.items():
         per_view = counts.setdefault(setting, {})
+        per_view0 = first.setdefault(setting, {})
         for i in idx:
             ep = ds.episode(i)
             env.reset(jax.random.wrap_key_data(reset_key_data(ep, f"{data} episode {i}")), setting)
-            actions = np.asarray(ep.extras.get(EXECUTED_ACTION_EXTRA, ep.action), np.float32)
-            for t, action in enumerate(actions):
+            for t, action in enumerate(executed_actions(ep)):
                 if t % every == 0:
                     poses = frame_poses(env.data)
                     for (s, h), render in zip(zip(sizes, pano_heights), renders):
@@ -94,15 +97,19 @@ def count_pixels(data, task: str, per_setting: int, sizes, pano_heights, every, 
                             seg = np.asarray(out[cam]["seg"])
                             side = s if cam in embodiment.LOCAL_CAMERAS else h
                             view = per_view.setdefault(f"{cam}@{side}", {})
+                            view0 = per_view0.setdefault(f"{cam}@{side}", {})
                             for c, cid in ids.items():
-                                view.setdefault(c, []).append(int((seg == cid).sum()))
+                                px = int((seg == cid).sum())
+                                view.setdefault(c, []).append(px)
+                                if t == 0:
+                                    view0.setdefault(c, []).append(px)
                 env.step(action)
                 if env.done:
                     break
-    return counts
+    return counts, first
 
 
-def summary_rows(counts: dict) -> list[dict]:
+def summary_rows(counts: dict, first: dict) -> list[dict]:
     """One row per setting, camera@size and class: frames, share visible, median when visible."""
     rows = []
     for setting, views in counts.items():
@@ -114,7 +121,7 @@ def summary_rows(counts: dict) -> list[dict]:
                     "setting": setting, "view": view, "class": c, "frames": int(px.size),
                     "visible": float((px > 0).mean()),
                     "median_px_when_visible": float(np.median(seen)) if seen.size else 0.0,
-                    "frame0_px": int(px[0]),
+                    "frame0_px": float(np.median(first[setting][view][c])),
                 })  # fmt: skip
     return rows
 
@@ -123,23 +130,25 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     classes = args.classes.split(",")
     try:
-        counts = count_pixels(args.data, args.task, args.per_setting, args.sizes,
+        counts, first = count_pixels(args.data, args.task, args.per_setting, args.sizes,
                               args.pano_heights, args.every, classes)  # fmt: skip
     except (ValueError, FileNotFoundError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows = summary_rows(counts)
-    print("| setting | view | class | frames | visible | median px when visible | frame 0 px |")
+    rows = summary_rows(counts, first)
+    print("| setting | view | class | frames | visible | median px when visible |"
+          " frame 0 px (median of episodes) |")  # fmt: skip
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         cells = [r["setting"], r["view"], r["class"], r["frames"], f"{r['visible']:.0%}",
-                 f"{r['median_px_when_visible']:.0f}", r["frame0_px"]]  # fmt: skip
+                 f"{r['median_px_when_visible']:.0f}", f"{r['frame0_px']:.0f}"]  # fmt: skip
         print("| " + " | ".join(str(c) for c in cells) + " |")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.out.with_suffix(".tmp")
         meta = vars(args) | {"data": str(args.data), "out": str(args.out)}
-        tmp.write_text(json.dumps({"args": meta, "rows": rows, "counts": counts}))
+        doc = {"args": meta, "rows": rows, "counts": counts, "frame0_counts": first}
+        tmp.write_text(json.dumps(doc))
         tmp.rename(args.out)
         print(f"wrote {args.out}")
     return 0
