@@ -230,6 +230,17 @@ class Loader:
             close()
 
 
+def _let_grain_read_its_flags() -> None:
+    """With a jaxlib that supports subprocess profiling (0.11+), grain 0.2.18 reads an Abseil
+    flag when it starts its workers, and Abseil raises UnparsedFlagAccessError in a program
+    that never parsed flags (ours use argparse; grain issue 1355, fixed after 0.2.18). Marking
+    the flags parsed keeps every flag at its declared default, which is what grain reads then."""
+    from absl import flags
+
+    if not flags.FLAGS.is_parsed():
+        flags.FLAGS.mark_as_parsed()
+
+
 def make_loader(
     dataset_root: str | os.PathLike,
     *,
@@ -323,6 +334,7 @@ def make_loader(
         grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=max(1, num_threads) * 2)
     )
     if num_workers > 0:
+        _let_grain_read_its_flags()
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
     description = {
         "dataset_frames": len(source),

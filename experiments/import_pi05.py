@@ -41,7 +41,7 @@ from tqdm import tqdm
 from data_pipeline.transforms import NormStats
 from experiments import configs, policies
 from panovla_jax import embodiment
-from panovla_jax.models import pano_encoder_checkpoint, pi05_weights
+from panovla_jax.models import encoder_checkpoint, pi05_weights
 from panovla_jax.models.panovla import PanoVLAModel
 from panovla_jax.training import checkpoint, freeze, train_state
 from panovla_jax.training.config import TrainConfig
@@ -89,7 +89,7 @@ def build_params(public: dict, cfg: TrainConfig, *, where: str) -> tuple[dict, l
     except ValueError as e:
         raise Pi05ImportError(f"{where} does not fit config {cfg.name!r}: {e}") from None
     if cfg.pano_encoder and "pano_encoder" in merged:
-        merged = pano_encoder_checkpoint.overlay(
+        merged = encoder_checkpoint.overlay_pano(
             merged, cfg.pano_encoder, cfg.model.pano_encoder_variant
         )
     # The key training's init_state uses with `pretrained=`, so the fresh leaves are the ones a

@@ -28,6 +28,14 @@ queried once with their own panoramas and once with each other's, with the same 
 reports the mean change of the first chunk's mean ω (rad/s) and how often its sign flips. A
 policy that ignores the panorama changes nothing (0 rad/s, no flips) whatever its turn
 agreement; one that reads the side flips the turn.
+
+``view_swap`` asks the same of the front view where the stop at the first table is decided: for
+consecutive held-out episodes of one setting, the frame where the expert has begun to brake
+(``braking_frame``) is queried once as recorded and once with the other episode's front view
+at its frame (state, wrists and panorama kept), with the same noise. It
+reports the mean change of the first chunk's mean planar velocity (m/s) against the mean
+difference between the two recorded chunks. A policy that steers by the front view moves about
+as much as the expert's chunks differ; one that ignores it, not at all.
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ from panovla_jax import embodiment
 
 LAYOUT = embodiment.ACTION
 OMEGA = LAYOUT.index("base_omega")
+BASE_VXY = [LAYOUT.index("base_vx"), LAYOUT.index("base_vy")]
 
 
 def queries(ds: Dataset, stride: int):
@@ -152,6 +161,7 @@ def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold:
         "checkpoint": str(checkpoint),
         "method": policy.config.method,
         "panorama_swap": panorama_swap(policy, ds),
+        "view_swap": view_swap(policy, ds),
         "overall": summarise(rows, threshold),
         "settings": {
             s: summarise([r for r in rows if r["setting"] == s], threshold) for s in settings
@@ -194,6 +204,66 @@ def panorama_swap(policy, ds: Dataset, sides=("left", "right")) -> dict | None:
     }
 
 
+# The expert's planar speed (m/s) while it brakes for its stop at the first table: the view swap
+# queries the first frame of the drive's braking at this speed or below, where the stop's place
+# is being decided.
+VIEW_SWAP_SPEED = 0.3
+
+
+def braking_frame(actions: np.ndarray, episode: dict) -> int | None:
+    """The first frame after the expert's peak planar speed, before its first stage, with the
+    speed at or below VIEW_SWAP_SPEED (actions: the dataset's [n, 17]); None if none."""
+    end = episode["stage_frames"][0] if episode["stage_frames"] else -1
+    if end <= 0:
+        return None
+    speed = np.linalg.norm(actions[episode["start"] : episode["start"] + end, BASE_VXY], axis=1)
+    peak = int(speed.argmax())
+    if speed[peak] <= VIEW_SWAP_SPEED:
+        return None
+    slow = np.nonzero(speed[peak:] <= VIEW_SWAP_SPEED)[0]
+    return peak + int(slow[0]) if len(slow) else None
+
+
+def view_swap(policy, ds: Dataset, camera: str = "front") -> dict | None:
+    """{"pairs", "velocity_change" m/s, "expert_difference" m/s} of the front-view swap (see
+    the module docstring), or None without two episodes of one setting to pair."""
+    actions = ds.lowdim()["action"]
+    by_setting: dict[str, list[tuple[dict, int]]] = {}
+    for e in ds.episodes:
+        t = braking_frame(actions, e)
+        if t is not None:
+            by_setting.setdefault(e["spatial_setting"], []).append((e, e["start"] + t))
+    pairs = [(a, b) for eps in by_setting.values() for a, b in zip(eps[0::2], eps[1::2])]
+    if not pairs:
+        return None
+    privileged = wants_privileged(policy, ds)
+    horizon = policy.config.action_horizon
+    own, swapped, expert = [], [], []
+    for pair in pairs:
+        obs = [observation(ds.frame(i), e["instruction"], privileged) for e, i in pair]
+        for mine, other in ((obs[0], obs[1]), (obs[1], obs[0])):
+            own.append(mine)
+            swapped.append(
+                dict(mine, images=dict(mine["images"], **{camera: other["images"][camera]}))
+            )
+        # each recorded chunk cut at its episode's end, as compare() cuts the truth
+        chunks = [
+            actions[i : min(i + horizon, e["start"] + e["length"]), BASE_VXY].mean(0)
+            for e, i in pair
+        ]
+        expert.append(float(np.linalg.norm(chunks[0] - chunks[1])))
+
+    def velocity(batch):
+        return np.asarray(policy.infer_batch(batch)["actions"])[:, :, BASE_VXY].mean(axis=1)
+
+    change = np.linalg.norm(velocity(own) - velocity(swapped), axis=-1)  # [2 * pairs]
+    return {
+        "pairs": len(pairs),
+        "velocity_change": float(change.mean()),
+        "expert_difference": float(np.mean(expert)),
+    }
+
+
 def _share(fraction: float, n: int) -> str:
     return f"{100 * fraction:.0f}% of {n}" if n else "—"
 
@@ -224,6 +294,19 @@ def table(results: list[dict]) -> str:
             lines.append(
                 f"| {method} | {w['pairs']} | {w['omega_change']:.3f} | "
                 f"{100 * w['flip_rate']:.0f}% | {w['expert_omega']:.2f} |"
+            )
+    views = [(r["method"], r["view_swap"]) for r in results if r.get("view_swap")]
+    if views:
+        lines += [
+            "",
+            "| method | same-setting pairs | planar velocity change, front views swapped "
+            "while braking (m/s) | expert chunks' difference (m/s) |",
+            "|---|---|---|---|",
+        ]
+        for method, v in views:
+            lines.append(
+                f"| {method} | {v['pairs']} | {v['velocity_change']:.3f} | "
+                f"{v['expert_difference']:.3f} |"
             )
     return "\n".join(lines)
 

@@ -29,8 +29,8 @@ import optax
 from tqdm import tqdm
 
 from data_pipeline import Dataset
+from panovla_jax.models import encoder_checkpoint as enc_ckpt
 from panovla_jax.models import pano_encoder
-from panovla_jax.models import pano_encoder_checkpoint as enc_ckpt
 from panovla_jax.training import checkpoint, train_state
 from panovla_jax.training.optimizer import OptimizerConfig, make_optimizer
 from sim.scene import SEG_CLASSES

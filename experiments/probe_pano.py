@@ -204,10 +204,10 @@ def main(argv=None) -> int:
     held_labels = np.array([names.index(s) for s in held_settings])
     encoder_params = None
     if args.pretrained:
-        from panovla_jax.models import pano_encoder_checkpoint
+        from panovla_jax.models import encoder_checkpoint
 
         try:
-            encoder_params, meta = pano_encoder_checkpoint.load(args.pretrained)
+            encoder_params, meta = encoder_checkpoint.load(args.pretrained)
         except (FileNotFoundError, OSError, ValueError) as e:
             print(f"probe_pano: --pretrained {args.pretrained}: {e}", file=sys.stderr)
             return 2

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
+import expert_episodes  # noqa: E402
 import serving_support as support  # noqa: E402
 
 from data_pipeline import stats  # noqa: E402
-from experiments import collect, evaluate  # noqa: E402
+from experiments import evaluate  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -109,10 +110,7 @@ def test_the_paper_protocol_in_the_twin_spreads_15_trials_over_the_settings(tiny
 
 @pytest.fixture(scope="module")
 def expert_data(tmp_path_factory):
-    data = tmp_path_factory.mktemp("expert") / "data"
-    argv = ["--task", "move_pen", "--episodes", "3", "--out", str(data), "--image-size", "8",
-            "--pano-height", "8"]  # fmt: skip
-    assert collect.main(argv) == 0
+    data = expert_episodes.collect_move_pen(tmp_path_factory, "expert", image_size=8)
     assert stats.main([str(data)]) == 0
     return data
 

@@ -151,3 +151,47 @@ def test_a_privileged_run_is_queried_with_the_recorded_positions_or_refused(tmp_
     assert offline_eval.main([*argv, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and PRIVILEGED_EXTRA in err and "without" in err
+
+
+def _braking_episode(rng, front_value: int, setting: str = "front"):
+    """A synthetic episode whose base accelerates to 0.6 m/s and brakes before its first stage
+    at frame 9; its front view one flat value (so two episodes' views are told apart)."""
+    ep = synthetic_episode(rng, num_frames=12, image_size=(36, 28), pano_height=20)
+    speed = np.array([0.0, 0.3, 0.6, 0.6, 0.5, 0.25, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0], np.float32)
+    ep.action[:, embodiment.ACTION.base] = 0.0
+    ep.action[:, embodiment.ACTION.index("base_vx")] = speed
+    ep.stages, ep.stage_frames = ("approach",), (9,)
+    ep.spatial_setting = setting
+    ep.images["front"] = np.full_like(ep.images["front"], front_value)
+    return ep
+
+
+def test_the_braking_frame_is_the_first_slow_frame_after_the_peak():
+    actions = _braking_episode(np.random.default_rng(5), 100).action
+    episode = {"start": 0, "stage_frames": [9]}
+    assert offline_eval.braking_frame(actions, episode) == 5  # 0.25 m/s, after the 0.6 peak
+    assert offline_eval.braking_frame(actions, {"start": 0, "stage_frames": [-1]}) is None
+    assert offline_eval.braking_frame(0.1 * actions, episode) is None  # never fast: no braking
+
+
+def test_the_view_swap_moves_a_policy_only_when_the_front_views_differ(tmp_path):
+    import jax
+
+    from experiments import policies
+
+    tok = support.make_tokenizer(tmp_path)
+    cfg = support.train_config(tokenizer=tok)
+    params = jax.tree.map(lambda x: 4 * x, support.random_params(cfg.model))
+    policy = policies.load_policy(
+        support.write_checkpoint(tmp_path / "run", cfg, params, support.norm_stats())
+    )
+    changes = {}
+    for name, values in (("distinct", (20, 230)), ("alike", (120, 120))):
+        rng = np.random.default_rng(6)
+        with DatasetWriter(tmp_path / name) as w:
+            for v in values:
+                w.add_episode(_braking_episode(rng, v))
+        result = offline_eval.view_swap(policy, offline_eval.Dataset(tmp_path / name))
+        assert result["pairs"] == 1 and result["expert_difference"] == 0.0  # the same speeds
+        changes[name] = result["velocity_change"]
+    assert changes["distinct"] > 1e-5 and changes["alike"] == 0.0

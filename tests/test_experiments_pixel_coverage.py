@@ -2,20 +2,21 @@
 expert episodes, and its refusals of bad input."""
 
 import json
+import os
+import sys
 
 import pytest
 
-from experiments import collect, pixel_coverage
+sys.path.insert(0, os.path.dirname(__file__))
+import expert_episodes  # noqa: E402
+
+from experiments import pixel_coverage  # noqa: E402
 from panovla_jax import embodiment
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cov") / "data"
-    argv = ["--task", "move_pen", "--episodes", "3", "--out", str(root), "--image-size", "8",
-            "--pano-height", "8"]  # fmt: skip
-    assert collect.main(argv) == 0
-    return root
+    return expert_episodes.collect_move_pen(tmp_path_factory, "cov", image_size=8)
 
 
 def test_counts_grow_with_resolution_and_the_wrist_sees_the_pen_at_the_reach(data, tmp_path):

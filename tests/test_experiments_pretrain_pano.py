@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import collect, configs, pretrain_pano
-from panovla_jax.models import pano_encoder, pano_encoder_checkpoint
+from panovla_jax.models import encoder_checkpoint, pano_encoder
 from panovla_jax.models.panovla import PanoVLAModel
 
 
@@ -69,13 +69,13 @@ def test_pretraining_learns_and_the_encoder_loads_into_panovla(dataset, tmp_path
     # What the trainer does with `pano_encoder=DIR`: overlay it onto the model's params.
     shapes = PanoVLAModel(configs.get_config("debug").model).param_shapes()
     params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    loaded = pano_encoder_checkpoint.overlay(params, out, "tiny")
-    saved, _ = pano_encoder_checkpoint.load(out)
+    loaded = encoder_checkpoint.overlay_pano(params, out, "tiny")
+    saved, _ = encoder_checkpoint.load(out)
     for a, b in zip(jax.tree.leaves(loaded["pano_encoder"]), jax.tree.leaves(saved)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not np.any(jax.tree.leaves(loaded["action_in_proj"])[0])  # the rest untouched
     with pytest.raises(ValueError, match="variant 'tiny' but the model uses 'base'"):
-        pano_encoder_checkpoint.overlay(params, out, "base")
+        encoder_checkpoint.overlay_pano(params, out, "base")
 
 
 def test_bad_inputs_are_named(tmp_path, dataset, capsys):
@@ -99,7 +99,7 @@ def test_bad_inputs_are_named(tmp_path, dataset, capsys):
     assert "segmentation label" in err and "4 classes" in err, err
     assert not (tmp_path / "o").exists()
     with pytest.raises(FileNotFoundError, match="encoder.json"):
-        pano_encoder_checkpoint.load(tmp_path)
+        encoder_checkpoint.load(tmp_path)
 
 
 def _pretrain(dataset, out, steps, *extra):
@@ -116,8 +116,8 @@ def test_an_interrupted_pretraining_resumes_where_it_stopped(dataset, tmp_path, 
     assert _pretrain(dataset, tmp_path / "split", 4) == 0
     assert _pretrain(dataset, tmp_path / "split", 8) == 0  # the same run, trained on
     assert "resumed" in capsys.readouterr().out
-    whole, whole_meta = pano_encoder_checkpoint.load(tmp_path / "whole")
-    split, split_meta = pano_encoder_checkpoint.load(tmp_path / "split")
+    whole, whole_meta = encoder_checkpoint.load(tmp_path / "whole")
+    split, split_meta = encoder_checkpoint.load(tmp_path / "split")
     assert split_meta["history"] == whole_meta["history"]
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(split)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

@@ -60,7 +60,7 @@ def test_a_frozen_pretrained_encoder_is_probed_as_saved(tmp_path):
 
     import jax
 
-    from panovla_jax.models import pano_encoder, pano_encoder_checkpoint
+    from panovla_jax.models import encoder_checkpoint, pano_encoder
 
     rng = np.random.default_rng(2)
     _dataset(tmp_path / "train", rng, 6)
@@ -68,7 +68,7 @@ def test_a_frozen_pretrained_encoder_is_probed_as_saved(tmp_path):
     old = dataclasses.replace(pano_encoder.get_config("tiny"), seg_classes=4)
     erp = np.zeros((1, 16, 32, 3), np.float32)
     params = pano_encoder.PanoEncoder(old).init(jax.random.PRNGKey(0), erp)["params"]
-    pano_encoder_checkpoint.save(tmp_path / "enc", params, {"variant": "tiny"})
+    encoder_checkpoint.save(tmp_path / "enc", params, {"variant": "tiny"})
     out = tmp_path / "probe.json"
     argv = ["--data", str(tmp_path / "train"), "--heldout", str(tmp_path / "held"),
             "--pretrained", str(tmp_path / "enc"), "--encoder", "base", "--grid", "2,4",
@@ -77,7 +77,7 @@ def test_a_frozen_pretrained_encoder_is_probed_as_saved(tmp_path):
     r = json.loads(out.read_text())
     assert r["encoder"] == "tiny" and r["pretrained"] == str(tmp_path / "enc")
     assert r["heldout_accuracy"]["all"] >= 0.6, r  # chance is 1/3
-    saved, _ = pano_encoder_checkpoint.load(tmp_path / "enc")
+    saved, _ = encoder_checkpoint.load(tmp_path / "enc")
     for a, b in zip(jax.tree.leaves(saved), jax.tree.leaves(params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

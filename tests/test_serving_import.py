@@ -17,7 +17,7 @@ from flax import traverse_util
 from experiments import import_pi05
 from experiments.policies import load_policy
 from panovla_jax import embodiment
-from panovla_jax.models import pano_encoder_checkpoint, pi05_weights
+from panovla_jax.models import encoder_checkpoint, pi05_weights
 from panovla_jax.training import checkpoint
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -49,7 +49,7 @@ def public(tmp_path_factory):
     params = support.random_params(dataclasses.replace(support.MODEL, method="pi05"), seed=7)
     pi05_weights.save_params_in_public_layout(root / "params", params)
     encoder = support.random_params(support.MODEL, seed=8)["pano_encoder"]
-    pano_encoder_checkpoint.save(root / "encoder", encoder, {"variant": "tiny"})
+    encoder_checkpoint.save(root / "encoder", encoder, {"variant": "tiny"})
     cfg = dataclasses.replace(support.train_config(), pano_encoder=str(root / "encoder"))
     (root / "config.json").write_text(cfg.to_json())
     return {

@@ -83,13 +83,17 @@ class TrainConfig:
     overwrite: bool = False  # allow replacing a run directory of a different config
     pretrained: str = ""  # public π0.5 params checkpoint to start from (empty = random init)
     pano_encoder: str = ""  # pretrained panorama encoder (experiments.pretrain_pano output)
+    # Pretrained local-view SigLIP, all but its head (experiments.probe_views --save-encoder);
+    # freeze it with frozen=siglip_body, which leaves the fresh head training.
+    image_encoder: str = ""
     allow_random_frozen: bool = False  # let frozen groups keep a random init (tests, debugging)
 
     def random_frozen(self) -> list[tuple[str, str]]:
         """The frozen groups no weights are loaded for: [(group, override that loads them)].
 
         ``lm`` is loaded by ``pretrained=`` (a π0.5 params checkpoint); ``pano_encoder`` (only
-        the panovla method has one) by ``pano_encoder=``. Groups named by regex are not judged.
+        the panovla method has one) by ``pano_encoder=``; ``siglip_body`` by ``image_encoder=``
+        or ``pretrained=``. Groups named by regex are not judged.
         """
         frozen = set(self.frozen)
         out = []
@@ -99,6 +103,9 @@ class TrainConfig:
         if has_encoder and {"pano_encoder", NAMED_FILTERS["pano_encoder"]} & frozen:
             if not self.pano_encoder:
                 out.append(("pano_encoder", "pano_encoder=PATH (experiments.pretrain_pano)"))
+        body = {"siglip_body", NAMED_FILTERS["siglip_body"]} & frozen
+        if body and not (self.image_encoder or self.pretrained):
+            out.append(("siglip_body", "image_encoder=PATH (experiments.probe_views)"))
         return out
 
     def check_frozen_sources(self) -> None:

@@ -21,6 +21,9 @@ NAMED_FILTERS = {
     "lm": "__lm__",
     "pano_encoder": r"^pano_encoder/",
     "siglip": r"^PaliGemma/img/",
+    # The local-view encoder without its projection head (a pretrained SigLIP of another
+    # width's model: the head is fresh and must train).
+    "siglip_body": r"^PaliGemma/img/(?!head/)",
     "action_expert": r"^PaliGemma/llm/.*_1(/|$)",
     "pano_expert": r"^PaliGemma/llm/.*_2(/|$)",
 }

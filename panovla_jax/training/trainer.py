@@ -19,7 +19,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh
 
-from panovla_jax.models import pano_encoder_checkpoint, pi05_weights
+from panovla_jax.models import encoder_checkpoint, pi05_weights
 from panovla_jax.models.panovla import PanoVLAModel
 from panovla_jax.training import checkpoint, freeze, sharding, train_state
 from panovla_jax.training.config import TrainConfig
@@ -73,7 +73,7 @@ class Trainer:
         """Fresh state, created in place with its shardings; pretrained parts overlaid."""
         cfg = self.config
         rng_data = jax.random.key_data(jax.random.key(cfg.seed))
-        if not cfg.pretrained and not cfg.pano_encoder:
+        if not (cfg.pretrained or cfg.pano_encoder or cfg.image_encoder):
             return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data)
         init_rng = jax.random.split(jax.random.wrap_key_data(rng_data))[0]
         params = jax.device_get(jax.jit(self.model.init)(init_rng))
@@ -82,10 +82,15 @@ class Trainer:
             params, kept = pi05_weights.merge_pi05_params(params, public)
             log.info("loaded π0.5 weights from %s; %d leaves fresh", cfg.pretrained, len(kept))
         if cfg.pano_encoder:
-            params = pano_encoder_checkpoint.overlay(
+            params = encoder_checkpoint.overlay_pano(
                 params, cfg.pano_encoder, cfg.model.pano_encoder_variant
             )
             log.info("loaded the panorama encoder from %s", cfg.pano_encoder)
+        if cfg.image_encoder:
+            params = encoder_checkpoint.overlay_image(
+                params, cfg.image_encoder, cfg.model.siglip_variant
+            )
+            log.info("loaded the local-view encoder from %s", cfg.image_encoder)
         return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data, params)
 
     def checkpoint_meta(self, step: int, loader_state, norm_stats: dict | None = None) -> dict:

@@ -1,0 +1,270 @@
+"""Can the local views locate the target? A supervised probe of the model's image route.
+
+`python -m experiments.probe_views --data DIR [--camera front] [--variant tiny/14] [--size 28]
+    [--heldout-episodes 30] [--every 4] [--steps 1500] [--out FILE.json] [--save-encoder DIR]`
+
+An image policy can only drive to the pen if its local views tell it where the pen is, to about
+the stop tolerance (a few centimetres). This trains, from scratch, the model's own image encoder
+(SigLIP ``variant`` at ``size``², every patch token kept, as the policy reads them) with one
+linear head on the flattened tokens, to regress the task's tracked bodies' positions in the
+robot's current base frame (``privileged_state``: x forward, y left, metres) from one camera,
+on every ``every``-th frame before the grasp. The last ``heldout-episodes`` episodes of the
+dataset (their own reset seeds) are held out. It reports the held-out error of each body against
+a probe that always answers the training mean, overall, per setting, and for the frames where the
+body is within ``near`` metres of the base (the last part of the approach, where the stop is
+decided). A held-out error near the mean predictor's means the view does not show the body at
+this resolution and encoder size; an error of a few centimetres means it does, and a policy that
+still fails to approach has a learning problem, not a visibility one.
+
+``--save-encoder`` keeps the trained SigLIP (without the probe's head) for a policy:
+``image_encoder=DIR frozen=siglip_body`` in a training config whose ``model.siglip_variant`` and
+``model.image_size`` are these.
+
+``size`` below the recorded side resamples by area averaging (each output pixel the mean of the
+recorded pixels it covers), which is close to, not the same as, rendering at that size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from data_pipeline.manifest import DatasetError
+from data_pipeline.reader import Dataset
+from data_pipeline.transforms import PRIVILEGED_EXTRA
+from panovla_jax import embodiment
+
+TASK_BODIES = {  # the tracked bodies in sim.tasks' order, three coordinates each in the extra
+    "move_pen": ("pen", "pen_holder"),
+}
+
+
+def area_resize(images: np.ndarray, size: int) -> np.ndarray:
+    """[n, s, s, 3] uint8 → [n, size, size, 3] float32 (0..255), each output pixel the mean of
+    the s/size × s/size input pixels it covers; s must be a multiple of size."""
+    s = images.shape[1]
+    if s == size:
+        return images.astype(np.float32)
+    if s % size:
+        raise ValueError(f"the recorded views are {s} px, not a multiple of --size {size}")
+    k = s // size
+    return images.reshape(len(images), size, k, size, k, 3).astype(np.float32).mean((2, 4))
+
+
+def load_frames(ds: Dataset, episodes: list[dict], camera: str, size: int, every: int):
+    """(images [n, size, size, 3] float32 in [-1, 1], targets [n, 2k] x/y of each tracked body
+    in the current base frame, settings [n]) from every ``every``-th frame of ``episodes`` before
+    their grasp (the second stage's first frame; the whole episode if it never came)."""
+    if camera not in ds.features["images"]:
+        raise DatasetError(
+            f"{ds.root}: no camera {camera!r} (it has {sorted(ds.features['images'])})"
+        )
+    if PRIVILEGED_EXTRA not in ds.features.get("extras", {}):
+        raise DatasetError(
+            f"{ds.root}: no {PRIVILEGED_EXTRA!r} extra (the bodies' positions); collect again"
+        )
+    images, targets, settings = [], [], []
+    for e in episodes:
+        stages = e.get("stage_frames") or []
+        end = stages[1] if len(stages) > 1 and stages[1] > 0 else e["length"]
+        for t in range(0, end, every):
+            frame = ds.frame(e["start"] + t)
+            images.append(frame["images"][camera])
+            positions = np.asarray(frame["extras"][PRIVILEGED_EXTRA], np.float32).reshape(-1, 3)
+            targets.append(positions[:, :2].reshape(-1))
+            settings.append(e["spatial_setting"])
+    if not images:
+        raise DatasetError(f"{ds.root}: no frames to probe")
+    x = area_resize(np.stack(images), size) / 127.5 - 1.0
+    return x, np.stack(targets), settings
+
+
+def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: float, seed: int):
+    """Fits encoder + linear head on images [n, s, s, 3], targets [n, d] (standardised inside);
+    → (predict(images) -> [n, d] in the targets' units, the encoder's params tree). The encoder
+    is built as the policy builds its local-view SigLIP (scanned blocks), so the tree fits
+    ``PaliGemma/img`` there."""
+    import jax
+    import optax
+    from flax import linen as nn
+
+    from panovla_jax.models import siglip
+
+    mean, std = targets.mean(0), targets.std(0) + 1e-6
+    y_all = (targets - mean) / std
+
+    class Probe(nn.Module):
+        @nn.compact
+        def __call__(self, x):  # [b, s, s, 3] → [b, d]
+            tokens, _ = siglip.Module(variant=variant, remat=False, dtype_mm="float32", name="img")(
+                x
+            )  # [b, n, width]
+            return nn.Dense(targets.shape[1])(tokens.reshape(len(tokens), -1))
+
+    model = Probe()
+    params = model.init(jax.random.PRNGKey(seed), images[:1])
+    schedule = optax.cosine_decay_schedule(lr, steps)
+    opt = optax.adamw(schedule, weight_decay=1e-4)
+    opt_state = opt.init(params)
+
+    @jax.jit
+    def step(params, opt_state, x, y):
+        def loss(p):
+            return ((model.apply(p, x) - y) ** 2).mean()
+
+        value, grads = jax.value_and_grad(loss)(params)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, value
+
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        idx = rng.integers(0, len(images), min(batch, len(images)))
+        params, opt_state, _ = step(params, opt_state, images[idx], y_all[idx])
+    apply = jax.jit(lambda x: model.apply(params, x))
+
+    def predict(x):
+        out = np.concatenate([np.asarray(apply(x[i : i + 256])) for i in range(0, len(x), 256)])
+        return out * std + mean
+
+    return predict, jax.device_get(params["params"]["img"])
+
+
+def errors(pred, truth, bodies, settings, near: float, baseline) -> dict:
+    """Per body: {"frames", "rmse_cm", "median_cm", "within_3cm", the median absolute forward
+    and lateral errors ("forward_median_abs_cm", "lateral_median_abs_cm"), the same three of the
+    ``baseline`` (the training mean) as "baseline_*", per setting, "near": all of it on frames
+    within ``near`` m} of the planar position error."""
+    out = {}
+    for k, body in enumerate(bodies):
+        sl = slice(2 * k, 2 * k + 2)
+        diff = (pred[:, sl] - truth[:, sl]) * 100.0  # [n, 2] cm, (forward, left)
+        err = np.linalg.norm(diff, axis=1)
+        base = np.linalg.norm(baseline[sl][None] - truth[:, sl], axis=1) * 100.0
+        dist = np.linalg.norm(truth[:, sl], axis=1)
+        names = np.array(settings)
+        out[body] = {
+            **_summary(err, diff, base, np.ones(len(err), bool)),
+            "near": _summary(err, diff, base, dist <= near),
+            "settings": {s: _summary(err, diff, base, names == s) for s in sorted(set(settings))},
+        }
+    return out
+
+
+def _summary(err, diff, base, sel) -> dict | None:
+    """The figures of errors() over the frames ``sel`` [n] bool (err, base: [n] cm; diff
+    [n, 2] cm the signed forward and lateral errors)."""
+    if not sel.any():
+        return None
+    return {
+        "frames": int(sel.sum()),
+        "rmse_cm": float(np.sqrt((err[sel] ** 2).mean())),
+        "median_cm": float(np.median(err[sel])),
+        "forward_median_abs_cm": float(np.median(np.abs(diff[sel, 0]))),
+        "lateral_median_abs_cm": float(np.median(np.abs(diff[sel, 1]))),
+        "within_3cm": float((err[sel] <= 3.0).mean()),
+        "baseline_rmse_cm": float(np.sqrt((base[sel] ** 2).mean())),
+        "baseline_median_cm": float(np.median(base[sel])),
+        "baseline_within_3cm": float((base[sel] <= 3.0).mean()),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="dataset (experiments.collect) with the extra")
+    p.add_argument("--task", default="move_pen", choices=sorted(TASK_BODIES))
+    p.add_argument("--camera", default="front", choices=embodiment.LOCAL_CAMERAS)
+    p.add_argument("--variant", default="tiny/14", help="SigLIP variant (the CPU tier's tiny/14)")
+    p.add_argument("--size", type=int, default=0, help="view side in px (0: as recorded)")
+    p.add_argument("--heldout-episodes", type=int, default=30)
+    p.add_argument("--every", type=int, default=4, help="every k-th frame before the grasp")
+    p.add_argument("--near", type=float, default=0.8, help="metres: the approach's last part")
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the result as JSON here")
+    p.add_argument("--save-encoder", help="keep the trained SigLIP here (encoder_checkpoint)")
+    args = p.parse_args(argv)
+    if min(args.steps, args.every, args.heldout_episodes, args.batch) < 1 or args.size < 0:
+        print(f"probe_views: --steps {args.steps}, --every {args.every}, --heldout-episodes "
+              f"{args.heldout_episodes} and --batch {args.batch} must be >= 1, --size "
+              f"{args.size} >= 0", file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        ds = Dataset(args.data)
+        episodes = [e for e in ds.episodes if e["task"] == args.task]
+        if len(episodes) <= args.heldout_episodes:
+            raise DatasetError(f"{args.data}: {len(episodes)} {args.task} episodes, need more "
+                               f"than --heldout-episodes {args.heldout_episodes}")  # fmt: skip
+        recorded = ds.features["images"][args.camera]["shape"][0]
+        size = args.size or recorded
+        train = episodes[: -args.heldout_episodes]
+        held = episodes[-args.heldout_episodes :]
+        x, y, _ = load_frames(ds, train, args.camera, size, args.every)
+        hx, hy, held_settings = load_frames(ds, held, args.camera, size, args.every)
+    except (DatasetError, FileNotFoundError, OSError, KeyError, ValueError) as e:
+        print(f"probe_views: {e}", file=sys.stderr)
+        return 2
+    bodies = TASK_BODIES[args.task]
+    if y.shape[1] != 2 * len(bodies):
+        print(f"probe_views: {args.data}: {PRIVILEGED_EXTRA} has {y.shape[1] // 2} bodies, "
+              f"{args.task} tracks {len(bodies)}", file=sys.stderr)  # fmt: skip
+        return 2
+    t0 = time.time()
+    try:
+        predict, encoder = train_probe(x, y, variant=args.variant, steps=args.steps,
+                                       batch=args.batch, lr=args.lr, seed=args.seed)  # fmt: skip
+    except ValueError as e:
+        print(f"probe_views: {e}", file=sys.stderr)
+        return 2
+    baseline = y.mean(0)
+    result = {
+        "data": args.data,
+        "camera": args.camera,
+        "recorded": recorded,
+        "size": size,
+        "variant": args.variant,
+        "steps": args.steps,
+        "train_frames": len(x),
+        "heldout_frames": len(hx),
+        "heldout_episodes": len(held),
+        "near_m": args.near,
+        "train": errors(predict(x), y, bodies, ["all"] * len(x), args.near, baseline),
+        "heldout": errors(predict(hx), hy, bodies, held_settings, args.near, baseline),
+        "seconds": round(time.time() - t0, 1),
+    }
+    for body in bodies:
+        tr, ho = result["train"][body], result["heldout"][body]
+        near = ho["near"]
+        near_txt = (f"; within {args.near} m ({near['frames']} frames): RMSE {near['rmse_cm']:.1f} "
+                    f"cm, median {near['median_cm']:.1f}, {near['within_3cm']:.0%} within 3 cm "
+                    f"(mean predictor {near['baseline_rmse_cm']:.1f}, "
+                    f"{near['baseline_median_cm']:.1f}, {near['baseline_within_3cm']:.0%})"
+                    ) if near else ""  # fmt: skip
+        print(
+            f"{args.camera} {size}² {args.variant}, {args.steps} steps ({result['seconds']} s), "
+            f"{body}: held-out RMSE {ho['rmse_cm']:.1f} cm (mean predictor "
+            f"{ho['baseline_rmse_cm']:.1f}), median {ho['median_cm']:.1f}, "
+            f"{ho['within_3cm']:.0%} within 3 cm; train {tr['rmse_cm']:.1f}{near_txt}"
+        )
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    if args.save_encoder:
+        from panovla_jax.models import encoder_checkpoint
+
+        meta = {"kind": "siglip", "variant": args.variant, "image_size": size,
+                "camera": args.camera, "data": args.data, "steps": args.steps,
+                "heldout": result["heldout"]}  # fmt: skip
+        encoder_checkpoint.save(args.save_encoder, encoder, meta)
+        print(f"wrote the encoder to {args.save_encoder}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""`experiments.probe_views`: the local-view localisation probe learns a visible target, reports
+its error against the mean predictor, and refuses bad input by name."""
+
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import expert_episodes  # noqa: E402
+
+from experiments import probe_views  # noqa: E402
+
+
+def _dots(n, rng):
+    """[n, 28, 28, 3] dark images with one bright 3×3 dot; its centre in [-1, 1]² as the target."""
+    images = np.full((n, 28, 28, 3), -0.8, np.float32)
+    centres = rng.integers(2, 26, size=(n, 2))
+    for img, (r, c) in zip(images, centres):
+        img[r - 1 : r + 2, c - 1 : c + 2] = 0.9
+    return images, (centres / 13.5 - 1.0).astype(np.float32)
+
+
+def test_the_probe_locates_a_visible_dot_far_better_than_the_mean():
+    rng = np.random.default_rng(0)
+    x, y = _dots(768, rng)
+    hx, hy = _dots(128, rng)
+    predict, _ = probe_views.train_probe(x, y, variant="tiny/14", steps=400, batch=64, lr=3e-3,
+                                      seed=0)  # fmt: skip
+    pred = predict(hx)
+    assert pred.shape == hy.shape
+    result = probe_views.errors(pred, hy, ("dot",), ["all"] * len(hy), near=0.5,
+                                baseline=y.mean(0))  # fmt: skip
+    dot = result["dot"]
+    # The mean predictor's error is about 0.8 of the [-1, 1] square; a probe that sees the dot
+    # gets well under half of that on images it never trained on.
+    assert dot["baseline_rmse_cm"] > 60.0
+    assert dot["rmse_cm"] < 0.5 * dot["baseline_rmse_cm"]
+    assert dot["frames"] == len(hy)
+
+
+def test_area_resize_averages_blocks():
+    img = np.arange(4 * 4 * 3, dtype=np.uint8).reshape(1, 4, 4, 3)
+    out = probe_views.area_resize(img, 2)
+    assert out.shape == (1, 2, 2, 3)
+    np.testing.assert_allclose(out[0, 0, 0], img[0, :2, :2].reshape(-1, 3).mean(0))
+    with pytest.raises(ValueError, match="multiple of --size 3"):
+        probe_views.area_resize(img, 3)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return expert_episodes.collect_move_pen(tmp_path_factory, "views", image_size=28)
+
+
+def test_the_cli_reports_each_body_on_held_out_episodes(data, tmp_path):
+    out = tmp_path / "probe.json"
+    argv = ["--data", str(data), "--heldout-episodes", "1", "--size", "14", "--every", "8",
+            "--steps", "3", "--out", str(out)]  # fmt: skip
+    assert probe_views.main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["size"] == 14 and result["recorded"] == 28 and result["heldout_episodes"] == 1
+    for body in ("pen", "pen_holder"):
+        held = result["heldout"][body]
+        assert held["frames"] == result["heldout_frames"] > 0
+        assert np.isfinite(held["rmse_cm"]) and held["baseline_rmse_cm"] > 0
+        assert len(held["settings"]) == 1  # the one held-out episode's setting
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--heldout-episodes", "3"], "need more than --heldout-episodes 3"),
+        (["--heldout-episodes", "1", "--size", "12"], "multiple of --size 12"),
+        (["--steps", "0"], "--steps 0"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(data, extra, message, capsys):
+    assert probe_views.main(["--data", str(data), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and err.count("\n") == 1
+
+
+def test_a_saved_encoder_lays_over_the_policy_all_but_its_head(data, tmp_path):
+    """What `image_encoder=DIR frozen=siglip_body` does: the probe's SigLIP replaces the
+    policy's local-view encoder leaf for leaf, the fresh head stays and stays trainable."""
+    import jax
+
+    from experiments import configs
+    from panovla_jax.models import encoder_checkpoint
+    from panovla_jax.models.panovla import PanoVLAModel
+    from panovla_jax.training import freeze
+
+    enc = tmp_path / "enc"
+    argv = ["--data", str(data), "--heldout-episodes", "1", "--every", "8", "--steps", "2",
+            "--save-encoder", str(enc)]  # fmt: skip
+    assert probe_views.main(argv) == 0
+    cfg = configs.apply_overrides(configs.get_config("cpu_pi05"), [])
+    assert cfg.model.siglip_variant == "tiny/14" and cfg.model.image_size == (28, 28)
+    shapes = PanoVLAModel(cfg.model).param_shapes()
+    params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    loaded = encoder_checkpoint.overlay_image(params, enc, "tiny/14")
+    saved, meta = encoder_checkpoint.load(enc)
+    assert meta["kind"] == "siglip" and meta["image_size"] == 28
+    img = loaded["PaliGemma"]["img"]
+    flat = {k: v for k, v in jax.tree_util.tree_leaves_with_path(img)}
+    assert len(jax.tree.leaves(saved)) == len(flat) - len(jax.tree.leaves(img["head"]))
+    for a, b in zip(jax.tree.leaves({k: v for k, v in img.items() if k != "head"}),
+                    jax.tree.leaves(saved)):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not any(np.any(x) for x in jax.tree.leaves(img["head"]))  # the head is not loaded
+    frozen = freeze.frozen_paths(loaded, freeze.resolve_filters(["siglip_body"]))
+    assert frozen and all(p.startswith("PaliGemma/img/") for p in frozen)
+    assert not any(p.startswith("PaliGemma/img/head/") for p in frozen)
+    with pytest.raises(ValueError, match="SigLIP 'mini/8'"):
+        encoder_checkpoint.overlay_image(params, enc, "mini/8")
+    # Freezing the body without weights for it is refused by name.
+    bare = configs.apply_overrides(configs.get_config("cpu_pi05"), ["frozen=siglip_body"])
+    with pytest.raises(ValueError, match="image_encoder=PATH"):
+        bare.check_frozen_sources()
+    configs.apply_overrides(bare, [f"image_encoder={enc}"]).check_frozen_sources()
