@@ -43,6 +43,7 @@ HEAVIEST_FILES = (
     "test_experiments_run_robot.py",
     "test_sim_render.py",
     "test_experiments_offline_eval.py",
+    "test_experiments_probe_views.py",
     "test_sim_replay.py",
 )
 

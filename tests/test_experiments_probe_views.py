@@ -23,6 +23,7 @@ def _dots(n, rng):
     return images, (centres / 13.5 - 1.0).astype(np.float32)
 
 
+@pytest.mark.slow  # a 400-step learning run (16 s): make test-slow and CI
 def test_the_probe_locates_a_visible_dot_far_better_than_the_mean():
     rng = np.random.default_rng(0)
     x, y = _dots(768, rng)
