@@ -35,6 +35,7 @@ def _episodes(root: Path) -> int:
         return 0
 
 
+@pytest.mark.slow  # moved out of make test for its 10-minute bound (2026-12-23: 720 s); CI runs it
 def test_killed_collect_keeps_finished_episodes_and_reruns_refuse_or_append(tmp_path):
     proc = subprocess.Popen(
         _collect(tmp_path, "--episodes", "200"), cwd=REPO, env=ENV,

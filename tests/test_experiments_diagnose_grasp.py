@@ -29,6 +29,7 @@ def setup(tmp_path_factory):
     return data, run
 
 
+@pytest.mark.slow  # moved out of make test for its 10-minute bound (2026-12-23: 720 s); CI runs it
 @pytest.mark.timeout(400)
 def test_the_expert_replay_grasps_where_it_was_recorded(setup, tmp_path, capsys):
     data, run = setup

@@ -57,7 +57,7 @@ def trained(tmp_path_factory):
 @pytest.mark.parametrize(
     "corrupt",
     [
-        checkpoint_faults.truncate_params,
+        pytest.param(checkpoint_faults.truncate_params, marks=pytest.mark.slow),  # the bound
         checkpoint_faults.truncate_meta,
         checkpoint_faults.remove_params,
     ],

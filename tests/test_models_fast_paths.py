@@ -227,7 +227,14 @@ def reference():
     return run, run(model)
 
 
-@pytest.mark.parametrize("name", list(FAST_VARIANTS))
+# The training default's remat (20 s here) runs with the slow tests: make test's 10-minute bound.
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.slow) if n == "remat saving nothing" else n
+        for n in FAST_VARIANTS
+    ],
+)
 def test_fast_variant_equals_the_reference_model(reference, name):
     run, (ref_loss, ref_grads, ref_sampled) = reference
     loss, grads, sampled = run(PanoVLAModel(dataclasses.replace(REFERENCE, **FAST_VARIANTS[name])))

@@ -158,6 +158,48 @@ def test_the_auxiliary_panorama_loss_adds_its_weighted_error_and_needs_its_targe
         model.compute_loss(params, rng, obs, actions)
     with pytest.raises(ValueError, match="pi05 has none"):
         dataclasses.replace(TINY, method="pi05", pano_aux_dim=6)
+    with pytest.raises(ValueError, match="pano_aux_source must be one of"):
+        dataclasses.replace(TINY, pano_aux_source="vlm")
+
+
+def test_the_auxiliary_loss_on_the_action_expert_trains_the_route_from_the_views():
+    # pi05 has no panorama expert: the head reads the action expert's tokens, and its error
+    # reaches the image encoder only through the action expert's attention to the prefix.
+    cfg = dataclasses.replace(TINY, method="pi05", pano_aux_dim=6, pano_aux_source="actions")
+    model = PanoVLAModel(cfg)
+    params = model.init(jax.random.key(0), batch_size=2)
+    assert params["pano_aux_head"]["kernel"].shape == (32, 6)  # tiny_action's width
+    # At init the action expert's adaRMS gates are zero (its layers add nothing): perturb every
+    # parameter, as a few training steps would.
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    noise = [0.05 * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]
+    params = jax.tree_util.tree_unflatten(tree, [x + n for x, n in zip(leaves, noise)])
+    obs, actions = cfg.fake_observation(2), cfg.fake_actions(2)
+    target = jnp.arange(12.0).reshape(2, 6) / 4
+
+    def aux_only(p):
+        _, pred = model.module.apply(
+            {"params": p}, obs, actions, jnp.full((2,), 0.5), return_pano_aux=True
+        )
+        return jnp.mean((pred - target) ** 2)
+
+    grads = jax.grad(aux_only)(params)
+    img = jax.tree_util.tree_leaves(grads["PaliGemma"]["img"])
+    assert max(float(jnp.abs(g).max()) for g in img) > 0
+    # The head reads tokens of the noisy chunk at the loss's own draw of t: the weighted error is
+    # what each unit of weight adds.
+    rng = jax.random.key(5)
+    losses = [
+        float(
+            PanoVLAModel(dataclasses.replace(cfg, pano_aux_weight=w)).compute_loss(
+                params, rng, obs, actions, pano_target=target
+            )
+        )
+        for w in (0.0, 2.0, 4.0)
+    ]
+    assert losses[1] > losses[0]
+    np.testing.assert_allclose(losses[2] - losses[1], losses[1] - losses[0], rtol=1e-4)
 
 
 @pytest.mark.slow

@@ -60,13 +60,16 @@ def test_one_control_period_end_to_end(sims):
         action[embodiment.ACTION.index("left_joint1_target")] = 0.2
         action[embodiment.ACTION.index("right_gripper_cmd")] = 1.0
         action[embodiment.ACTION.index("base_vx")] = 0.3
+        start = time.monotonic()
         for _ in range(25):
             robot.apply(action)
             time.sleep(embodiment.CONTROL_DT)
         state = robot.read_observation()["state"]
+        # The simulated base integrates in wall time: a loaded machine oversleeps the periods.
+        elapsed = time.monotonic() - start
         assert state[embodiment.STATE.index("left_joint1")] == pytest.approx(0.2, abs=1e-3)
         assert state[embodiment.STATE.index("right_gripper")] == 1.0
-        assert 0.1 < state[embodiment.STATE.index("base_x")] < 0.35
+        assert 0.1 < state[embodiment.STATE.index("base_x")] < 0.3 * elapsed + 0.05
         assert devices["base"].last_command()[1][0] == pytest.approx(0.3)
         assert robot.safe_stop() == []
         time.sleep(0.05)

@@ -177,6 +177,7 @@ def _rollout(reset, step, rng, actions):
     return traj
 
 
+@pytest.mark.slow  # moved out of make test for its 10-minute bound (2026-12-23: 720 s); CI runs it
 @pytest.mark.timeout(900)
 def test_mjx_env_shapes_determinism_and_agreement_with_mujoco(mjx_env):
     env, reset, step = mjx_env

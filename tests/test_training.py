@@ -40,6 +40,7 @@ def built():
     return cfg, tr
 
 
+@pytest.mark.slow  # moved out of make test for its 10-minute bound (2026-12-23: 720 s); CI runs it
 def test_frozen_params_stay_trainable_ones_move_and_optimizer_holds_only_trainable(built):
     cfg, tr = built
     state = tr.init_state()

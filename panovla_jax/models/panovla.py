@@ -49,6 +49,8 @@ METHOD_PRESETS: dict[str, tuple[str, str | None]] = {
     "panovla_siglip": ("expert", "siglip"),
 }
 METHODS = tuple(METHOD_PRESETS)
+# Where ModelConfig.pano_aux_dim's head reads: the panorama expert's or the action expert's tokens.
+AUX_SOURCES = ("pano", "actions")
 # Routes that add the panorama to the VLM's images.
 IMAGE_ROUTES = ("extra_image", "stacked_image")
 
@@ -88,6 +90,12 @@ class ModelConfig:
     # help there, and the 4x8 adapter grid turned out to be the cause (experiments/RESULTS.md).
     pano_aux_dim: int = 0
     pano_aux_weight: float = 0.0
+    # Which expert's mean output token that head reads: "pano" (the panorama expert, as above)
+    # or "actions" (the action expert's H tokens). With "actions" the loss asks the action
+    # expert itself to fetch the targets' positions from the prefix through its attention, the
+    # one route from the views to the actions, which the flow loss alone did not teach a VLM
+    # trained from scratch (experiments/RESULTS.md, P16-P18).
+    pano_aux_source: str = "pano"
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     remat: bool = True  # rematerialise scanned layers in the backward pass
     remat_policy: str = "nothing_saveable"  # jax.checkpoint_policies name for the scanned layers
@@ -138,8 +146,15 @@ class ModelConfig:
                 f"pano_aux_dim {self.pano_aux_dim} and pano_aux_weight {self.pano_aux_weight} "
                 "must be >= 0"
             )
-        if self.pano_aux_dim and not self.uses_pano_expert:
-            raise ValueError(f"pano_aux_dim needs a panorama expert; {self.method} has none")
+        if self.pano_aux_source not in AUX_SOURCES:
+            raise ValueError(
+                f"pano_aux_source must be one of {AUX_SOURCES}, got {self.pano_aux_source!r}"
+            )
+        if self.pano_aux_dim and self.pano_aux_source == "pano" and not self.uses_pano_expert:
+            raise ValueError(
+                f"pano_aux_dim with pano_aux_source 'pano' needs a panorama expert; "
+                f"{self.method} has none"
+            )
         if not (math.isfinite(self.base_loss_weight) and self.base_loss_weight > 0):
             raise ValueError(f"base_loss_weight must be > 0, got {self.base_loss_weight}")
         if not 0 < self.real_action_dim <= self.action_dim:
@@ -395,7 +410,8 @@ class PanoVLA(nn.Module):
     ):
         """One pass over every block (training): predicted velocity [b, H, A]; with
         ``return_pano_aux`` (a model with ``pano_aux_dim``) also the auxiliary head's
-        prediction [b, pano_aux_dim] from the panorama expert's mean output token."""
+        prediction [b, pano_aux_dim] from the mean output token of the expert
+        ``pano_aux_source`` names."""
         dtype = jnp.dtype(self.config.dtype)
         prefix, prefix_mask, prefix_ar = self.embed_prefix(obs)
         suffix, suffix_mask, suffix_ar, cond = self.embed_suffix(noisy_actions, time, obs.state)
@@ -426,8 +442,9 @@ class PanoVLA(nn.Module):
         velocity = self.project_actions(outputs[1])
         if not return_pano_aux:
             return velocity
-        pano_mean = outputs[2].astype(jnp.float32).mean(axis=1)  # [b, d_pano]
-        return velocity, self.pano_aux_head(pano_mean)
+        read = outputs[2] if self.config.pano_aux_source == "pano" else outputs[1]
+        mean = read.astype(jnp.float32).mean(axis=1)  # [b, d_pano or d_act]
+        return velocity, self.pano_aux_head(mean)
 
 
 @dataclasses.dataclass(frozen=True)
