@@ -36,6 +36,15 @@ at its frame (state, wrists and panorama kept), with the same noise. It
 reports the mean change of the first chunk's mean planar velocity (m/s) against the mean
 difference between the two recorded chunks. A policy that steers by the front view moves about
 as much as the expert's chunks differ; one that ignores it, not at all.
+
+``near_table`` asks whether the base's commands follow the target where the stop is decided:
+on every ``NEAR_EVERY``-th held-out frame before the grasp with the task's first tracked body
+(the sim's privileged positions) within ``NEAR_M`` of the base, the predicted and the expert's
+mean v_x and v_y over the next ``NEAR_STEPS`` steps: their correlation and RMSE per axis, beside
+the expert's spread. For a run with an auxiliary position head (``model.pano_aux_dim``) it also
+reports where the head puts that body on the same frames: median error, share within 3 cm, and
+the median sideways error. A head that places the body to a centimetre while v_y misses the
+expert's says the position reaches the action expert and is not turned into the command.
 """
 
 from __future__ import annotations
@@ -162,6 +171,7 @@ def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold:
         "method": policy.config.method,
         "panorama_swap": panorama_swap(policy, ds),
         "view_swap": view_swap(policy, ds),
+        "near_table": near_table(policy, ds, batch),
         "overall": summarise(rows, threshold),
         "settings": {
             s: summarise([r for r in rows if r["setting"] == s], threshold) for s in settings
@@ -264,6 +274,75 @@ def view_swap(policy, ds: Dataset, camera: str = "front") -> dict | None:
     }
 
 
+# The near-table report: frames with the target within NEAR_M metres of the base, every
+# NEAR_EVERY-th before the grasp, each command averaged over its first NEAR_STEPS steps (the
+# part of the chunk a re-planning policy executes).
+NEAR_M = 0.8
+NEAR_EVERY = 4
+NEAR_STEPS = 8
+
+
+def agreement(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """pred, truth [n] → {"corr", "rmse", "truth_std"} (in truth's units); corr is NaN when
+    either side does not vary."""
+    pred, truth = np.asarray(pred, np.float64), np.asarray(truth, np.float64)
+    varies = pred.std() > 0 and truth.std() > 0
+    return {
+        "corr": float(np.corrcoef(pred, truth)[0, 1]) if varies else float("nan"),
+        "rmse": float(np.sqrt(np.mean((pred - truth) ** 2))),
+        "truth_std": float(truth.std()),
+    }
+
+
+def near_table(policy, ds: Dataset, batch: int = 32) -> dict | None:
+    """The near-table report (module docstring): {"frames", "vx"/"vy": agreement() in m/s,
+    "aux": {"median_cm", "within_3cm", "lateral_median_cm"} or None}; None for a dataset
+    without the privileged positions or without a frame near the target."""
+    if PRIVILEGED_EXTRA not in ds.features.get("extras", {}):
+        return None
+    privileged = wants_privileged(policy, ds)
+    actions = ds.lowdim()["action"]
+    obs, target, expert = [], [], []
+    for e in ds.episodes:
+        stages = e.get("stage_frames") or []
+        end = stages[1] if len(stages) > 1 and stages[1] > 0 else e["length"]
+        for t in range(0, end, NEAR_EVERY):
+            frame = ds.frame(e["start"] + t)
+            body = np.asarray(frame["extras"][PRIVILEGED_EXTRA], np.float32).reshape(-1, 3)[0]
+            if np.hypot(body[0], body[1]) > NEAR_M:
+                continue
+            obs.append(observation(frame, e["instruction"], privileged))
+            target.append(body[:2])
+            nxt = actions[e["start"] + t : e["start"] + min(t + NEAR_STEPS, e["length"])]
+            expert.append(nxt[:, BASE_VXY].mean(axis=0))
+    if not obs:
+        return None
+    pred, aux = [], []
+    has_aux = bool(policy.config.pano_aux_dim)
+    for lo in range(0, len(obs), batch):
+        part = obs[lo : lo + batch]
+        chunk = np.asarray(policy.infer_batch(part)["actions"])
+        pred.append(chunk[:, :NEAR_STEPS][:, :, BASE_VXY].mean(axis=1))
+        if has_aux:
+            aux.append(policy.auxiliary_positions(part)[:, :2])
+    pred, expert, target = np.concatenate(pred), np.stack(expert), np.stack(target)
+    out = {
+        "frames": len(obs),
+        "vx": agreement(pred[:, 0], expert[:, 0]),
+        "vy": agreement(pred[:, 1], expert[:, 1]),
+        "aux": None,
+    }
+    if has_aux:
+        guess = np.concatenate(aux)
+        err = np.linalg.norm(guess - target, axis=1)
+        out["aux"] = {
+            "median_cm": float(np.median(err) * 100),
+            "within_3cm": float(np.mean(err < 0.03)),
+            "lateral_median_cm": float(np.median(np.abs(guess[:, 1] - target[:, 1])) * 100),
+        }
+    return out
+
+
 def _share(fraction: float, n: int) -> str:
     return f"{100 * fraction:.0f}% of {n}" if n else "—"
 
@@ -307,6 +386,28 @@ def table(results: list[dict]) -> str:
             lines.append(
                 f"| {method} | {v['pairs']} | {v['velocity_change']:.3f} | "
                 f"{v['expert_difference']:.3f} |"
+            )
+    nears = [(r["method"], r["near_table"]) for r in results if r.get("near_table")]
+    if nears:
+        lines += [
+            "",
+            f"| method | frames, target within {NEAR_M} m | v_x: corr. / RMSE (m/s) | "
+            "v_y: corr. / RMSE (m/s) | expert std v_x / v_y (m/s) | aux head: median / "
+            "within 3 cm / sideways median |",
+            "|---|---|---|---|---|---|",
+        ]
+        for method, n in nears:
+            vx, vy, aux = n["vx"], n["vy"], n["aux"]
+            head = "—"
+            if aux:
+                head = (
+                    f"{aux['median_cm']:.1f} cm / {100 * aux['within_3cm']:.0f}% / "
+                    f"{aux['lateral_median_cm']:.1f} cm"
+                )
+            lines.append(
+                f"| {method} | {n['frames']} | {vx['corr']:.2f} / {vx['rmse']:.3f} | "
+                f"{vy['corr']:.2f} / {vy['rmse']:.3f} | {vx['truth_std']:.3f} / "
+                f"{vy['truth_std']:.3f} | {head} |"
             )
     return "\n".join(lines)
 

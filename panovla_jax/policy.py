@@ -335,6 +335,7 @@ class Policy:
         self._output_transform = output_transform
         self._rng = jax.random.key(self.seed)
         self._sample = _sampler(model, self.num_steps, self.noise_scale)
+        self._aux = None  # auxiliary_positions' compiled head, on first use
         self._expected = _expected_sample(model.config)
         cfg = model.config
         self.metadata = {
@@ -408,6 +409,20 @@ class Policy:
             "output_ms": _ms(t3 - t2),
         }
         return {"actions": absolute, "policy_timing": timing, "clamped_values": clamped}
+
+    def auxiliary_positions(self, observations: Sequence) -> np.ndarray:
+        """b raw observations → the model's auxiliary position head's reading [b,
+        pano_aux_dim] (metres, as its training target: the sim's tracked bodies in the base
+        frame). A diagnostic of what the model knows of the targets; ValueError for a model
+        without the head."""
+        if not self.config.pano_aux_dim:
+            raise ValueError("this policy's model has no auxiliary head (pano_aux_dim is 0)")
+        if self._aux is None:
+            self._aux = jax.jit(self.model.auxiliary_prediction)
+        batch, _ = self.prepare_batch(observations)
+        # Its own key, derived: the sampler's noise stays what it would have been.
+        rng = jax.random.fold_in(self._rng, 1)
+        return np.asarray(jax.device_get(self._aux(self._params, rng, batch)), np.float32)
 
     def prepare_batch(self, observations: Sequence) -> tuple[Observation, np.ndarray]:
         """Check and transform b raw observations: (model Observation [b, ...], raw states

@@ -195,3 +195,61 @@ def test_the_view_swap_moves_a_policy_only_when_the_front_views_differ(tmp_path)
         assert result["pairs"] == 1 and result["expert_difference"] == 0.0  # the same speeds
         changes[name] = result["velocity_change"]
     assert changes["distinct"] > 1e-5 and changes["alike"] == 0.0
+
+
+def test_agreement_is_one_for_the_truth_and_minus_one_for_its_mirror():
+    truth = np.array([0.1, -0.2, 0.3, 0.0])
+    same = offline_eval.agreement(truth, truth)
+    assert same["corr"] == pytest.approx(1.0) and same["rmse"] == 0.0
+    assert offline_eval.agreement(-truth, truth)["corr"] == pytest.approx(-1.0)
+    flat = offline_eval.agreement(np.zeros(4), truth)
+    assert np.isnan(flat["corr"]) and flat["rmse"] == pytest.approx(np.sqrt(np.mean(truth**2)))
+    assert flat["truth_std"] == pytest.approx(truth.std())
+
+
+def test_near_table_counts_the_near_frames_and_reads_the_auxiliary_head(tmp_path):
+    import dataclasses
+
+    from data_pipeline.transforms import PRIVILEGED_EXTRA
+
+    rng = np.random.default_rng(7)
+    # The pen (first body) 0.5 m ahead for the first 6 frames, then 2 m away; 10 frames.
+    pos = np.zeros((10, 6), np.float32)
+    pos[:, 0] = np.where(np.arange(10) < 6, 0.5, 2.0)
+    pos[:, 1] = np.linspace(-0.1, 0.1, 10)
+    data, bare = tmp_path / "near", tmp_path / "bare"
+    with DatasetWriter(data) as w, DatasetWriter(bare) as wb:
+        for _ in range(2):
+            ep = synthetic_episode(rng, num_frames=10, image_size=(36, 28), pano_height=20)
+            wb.add_episode(ep)
+            w.add_episode(dataclasses.replace(ep, extras={PRIVILEGED_EXTRA: pos}))
+    tok = support.make_tokenizer(tmp_path)
+    runs = {}
+    for name, model in (
+        ("plain", support.MODEL),
+        ("aux", dataclasses.replace(support.MODEL, pano_aux_source="actions", pano_aux_dim=6)),
+    ):
+        cfg = support.train_config(model, tok)
+        runs[name] = support.write_checkpoint(
+            tmp_path / name, cfg, support.random_params(cfg.model), support.norm_stats()
+        )
+    ds = offline_eval.Dataset(data)
+    policy = offline_eval.policies.load_policy(runs["aux"])
+    near = offline_eval.near_table(policy, ds)  # one batch: the same noise as below
+    assert near["frames"] == 2 * 2  # frames 0 and 4 of each episode: 8 is 2 m away
+    assert set(near["vx"]) == {"corr", "rmse", "truth_std"}
+    # the head's reading, as the policy gives it, against the recorded positions
+    obs = [
+        offline_eval.observation(ds.frame(e["start"] + t), e["instruction"])
+        for e in ds.episodes
+        for t in (0, 4)
+    ]
+    guess = policy.auxiliary_positions(obs)[:, :2]
+    truth = np.stack([pos[0, :2], pos[4, :2]] * 2)
+    want = np.median(np.linalg.norm(guess - truth, axis=1)) * 100
+    assert near["aux"]["median_cm"] == pytest.approx(want, rel=1e-5)
+    plain = offline_eval.policies.load_policy(runs["plain"])
+    assert offline_eval.near_table(plain, ds)["aux"] is None
+    with pytest.raises(ValueError, match="no auxiliary head"):
+        plain.auxiliary_positions(obs)
+    assert offline_eval.near_table(policy, offline_eval.Dataset(bare)) is None

@@ -534,6 +534,20 @@ class PanoVLAModel:
         flow_loss = jnp.sum(sq) / jnp.maximum(jnp.sum(mask), 1.0)
         return flow_loss + cfg.pano_aux_weight * aux_loss
 
+    def auxiliary_prediction(self, params: dict, rng: jax.Array, observation: Observation):
+        """The auxiliary position head's reading [b, pano_aux_dim] (a model with
+        ``pano_aux_dim``), at flow time 1: the noisy chunk is pure noise, as at the sampler's
+        first step (a head on the panorama expert does not read it at all)."""
+        cfg = self.config
+        if not cfg.pano_aux_dim:
+            raise ValueError("this model has no auxiliary head (pano_aux_dim is 0)")
+        b = observation.state.shape[0]
+        noise = jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
+        _, aux = self.module.apply(
+            {"params": params}, observation, noise, jnp.ones((b,)), return_pano_aux=True
+        )
+        return aux
+
     def encode_context(self, params: dict, observation: Observation):
         """Prefix (and panorama block) into the KV cache: (kv_cache, context_mask [b, s])."""
         module = self.inference_module
