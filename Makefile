@@ -21,8 +21,8 @@ test: $(STAMP) openpi-client-venv
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m "not slow"
 
 # The tests marked slow (learning runs, multi-process kill and resume, the 8-device mesh): about
-# 214 s on 2 cores, measured before six heavy cases joined them (2026-12-23). CI runs them after
-# `make test`.
+# 383 s on 2 cores with the six heavy cases that joined them on 2026-12-23 (214 s before). CI runs
+# them after `make test`.
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder -m slow
 
