@@ -347,7 +347,17 @@ def _share(fraction: float, n: int) -> str:
     return f"{100 * fraction:.0f}% of {n}" if n else "—"
 
 
+def row_labels(results: list[dict]) -> list[str]:
+    """Each result's name in the tables: its method, or "run (method)" when two results share
+    a method (runs of one method differ only by their directory)."""
+    methods = [r["method"] for r in results]
+    if len(set(methods)) == len(methods):
+        return methods
+    return [f"{Path(r['checkpoint']).name} ({r['method']})" for r in results]
+
+
 def table(results: list[dict]) -> str:
+    results = [dict(r, method=label) for r, label in zip(results, row_labels(results))]
     lines = [
         "| method | setting | queries | arm RMSE (rad) | gripper acc. | base RMSE "
         "| turn agreement | at frame 0 |",

@@ -253,3 +253,9 @@ def test_near_table_counts_the_near_frames_and_reads_the_auxiliary_head(tmp_path
     with pytest.raises(ValueError, match="no auxiliary head"):
         plain.auxiliary_positions(obs)
     assert offline_eval.near_table(policy, offline_eval.Dataset(bare)) is None
+
+
+def test_rows_name_the_run_when_two_runs_share_a_method():
+    assert offline_eval.row_labels([{"method": "pi05", "checkpoint": "runs/a"}]) == ["pi05"]
+    two = [{"method": "pi05", "checkpoint": "runs/a"}, {"method": "pi05", "checkpoint": "x/b/"}]
+    assert offline_eval.row_labels(two) == ["a (pi05)", "b (pi05)"]
