@@ -33,6 +33,19 @@ QUANTILE_EPS = 1e-6  # the π0.5 denominator guard in (x - q01) / (q99 - q01 + e
 PRIVILEGED_EXTRA = "privileged_state"
 
 
+def tracked_positions(frame: dict) -> np.ndarray:
+    """A recorded frame's tracked bodies (PRIVILEGED_EXTRA) → [k, 3] float32: x forward, y left,
+    z up, metres, in the robot's current base frame, in the task's order of bodies."""
+    return np.asarray(frame["extras"][PRIVILEGED_EXTRA], np.float32).reshape(-1, 3)
+
+
+def frames_before_stage(episode: dict, stage: int) -> int:
+    """How many leading frames of an episode (a Dataset.episodes entry) come before its stage
+    number ``stage`` (0-based) was complete: the whole episode if that stage never was."""
+    done = (episode.get("stage_frames") or [])[stage : stage + 1]
+    return done[0] if done and done[0] > 0 else episode["length"]
+
+
 # -- normalisation statistics ----------------------------------------------------------------
 
 

@@ -59,7 +59,7 @@ from tqdm import tqdm
 
 from data_pipeline import Dataset
 from data_pipeline.manifest import DatasetError
-from data_pipeline.transforms import PRIVILEGED_EXTRA
+from data_pipeline.transforms import PRIVILEGED_EXTRA, frames_before_stage, tracked_positions
 from experiments import policies
 from panovla_jax import embodiment
 
@@ -304,11 +304,9 @@ def near_table(policy, ds: Dataset, batch: int = 32) -> dict | None:
     actions = ds.lowdim()["action"]
     obs, target, expert = [], [], []
     for e in ds.episodes:
-        stages = e.get("stage_frames") or []
-        end = stages[1] if len(stages) > 1 and stages[1] > 0 else e["length"]
-        for t in range(0, end, NEAR_EVERY):
+        for t in range(0, frames_before_stage(e, 1), NEAR_EVERY):
             frame = ds.frame(e["start"] + t)
-            body = np.asarray(frame["extras"][PRIVILEGED_EXTRA], np.float32).reshape(-1, 3)[0]
+            body = tracked_positions(frame)[0]
             if np.hypot(body[0], body[1]) > NEAR_M:
                 continue
             obs.append(observation(frame, e["instruction"], privileged))
@@ -356,6 +354,11 @@ def row_labels(results: list[dict]) -> list[str]:
     return [f"{Path(r['checkpoint']).name} ({r['method']})" for r in results]
 
 
+def _block(header: list[str], rows: list[str]) -> list[str]:
+    """A further markdown table: a blank line, the header cells, the separator, the rows."""
+    return ["", "| " + " | ".join(header) + " |", "|" + "---|" * len(header), *rows]
+
+
 def table(results: list[dict]) -> str:
     results = [dict(r, method=label) for r, label in zip(results, row_labels(results))]
     lines = [
@@ -373,40 +376,29 @@ def table(results: list[dict]) -> str:
             )
     swaps = [(r["method"], r["panorama_swap"]) for r in results if r.get("panorama_swap")]
     if swaps:
-        lines += [
-            "",
-            "| method | left/right pairs | ω change, panoramas swapped (rad/s) | turn flipped | "
-            "expert |ω| (rad/s) |",
-            "|---|---|---|---|---|",
-        ]
-        for method, w in swaps:
-            lines.append(
-                f"| {method} | {w['pairs']} | {w['omega_change']:.3f} | "
-                f"{100 * w['flip_rate']:.0f}% | {w['expert_omega']:.2f} |"
-            )
+        header = ["method", "left/right pairs", "ω change, panoramas swapped (rad/s)",
+                  "turn flipped", "expert |ω| (rad/s)"]  # fmt: skip
+        lines += _block(header, [
+            f"| {m} | {w['pairs']} | {w['omega_change']:.3f} | {100 * w['flip_rate']:.0f}% | "
+            f"{w['expert_omega']:.2f} |"
+            for m, w in swaps
+        ])  # fmt: skip
     views = [(r["method"], r["view_swap"]) for r in results if r.get("view_swap")]
     if views:
-        lines += [
-            "",
-            "| method | same-setting pairs | planar velocity change, front views swapped "
-            "while braking (m/s) | expert chunks' difference (m/s) |",
-            "|---|---|---|---|",
-        ]
-        for method, v in views:
-            lines.append(
-                f"| {method} | {v['pairs']} | {v['velocity_change']:.3f} | "
-                f"{v['expert_difference']:.3f} |"
-            )
+        header = ["method", "same-setting pairs",
+                  "planar velocity change, front views swapped while braking (m/s)",
+                  "expert chunks' difference (m/s)"]  # fmt: skip
+        lines += _block(header, [
+            f"| {m} | {v['pairs']} | {v['velocity_change']:.3f} | {v['expert_difference']:.3f} |"
+            for m, v in views
+        ])  # fmt: skip
     nears = [(r["method"], r["near_table"]) for r in results if r.get("near_table")]
     if nears:
-        lines += [
-            "",
-            f"| method | frames, target within {NEAR_M} m | v_x: corr. / RMSE (m/s) | "
-            "v_y: corr. / RMSE (m/s) | expert std v_x / v_y (m/s) | aux head: median / "
-            "within 3 cm / sideways median |",
-            "|---|---|---|---|---|---|",
-        ]
-        for method, n in nears:
+        header = ["method", f"frames, target within {NEAR_M} m", "v_x: corr. / RMSE (m/s)",
+                  "v_y: corr. / RMSE (m/s)", "expert std v_x / v_y (m/s)",
+                  "aux head: median / within 3 cm / sideways median"]  # fmt: skip
+        rows = []
+        for m, n in nears:
             vx, vy, aux = n["vx"], n["vy"], n["aux"]
             head = "—"
             if aux:
@@ -414,11 +406,12 @@ def table(results: list[dict]) -> str:
                     f"{aux['median_cm']:.1f} cm / {100 * aux['within_3cm']:.0f}% / "
                     f"{aux['lateral_median_cm']:.1f} cm"
                 )
-            lines.append(
-                f"| {method} | {n['frames']} | {vx['corr']:.2f} / {vx['rmse']:.3f} | "
+            rows.append(
+                f"| {m} | {n['frames']} | {vx['corr']:.2f} / {vx['rmse']:.3f} | "
                 f"{vy['corr']:.2f} / {vy['rmse']:.3f} | {vx['truth_std']:.3f} / "
                 f"{vy['truth_std']:.3f} | {head} |"
             )
+        lines += _block(header, rows)
     return "\n".join(lines)
 
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from data_pipeline.manifest import DatasetError
 from data_pipeline.reader import Dataset
-from data_pipeline.transforms import PRIVILEGED_EXTRA
+from data_pipeline.transforms import PRIVILEGED_EXTRA, frames_before_stage, tracked_positions
 from panovla_jax import embodiment
 
 TASK_BODIES = {  # the tracked bodies in sim.tasks' order, three coordinates each in the extra
@@ -70,12 +70,10 @@ def load_frames(ds: Dataset, episodes: list[dict], camera: str, size: int, every
         )
     images, targets, settings = [], [], []
     for e in episodes:
-        stages = e.get("stage_frames") or []
-        end = stages[1] if len(stages) > 1 and stages[1] > 0 else e["length"]
-        for t in range(0, end, every):
+        for t in range(0, frames_before_stage(e, 1), every):
             frame = ds.frame(e["start"] + t)
             images.append(frame["images"][camera])
-            positions = np.asarray(frame["extras"][PRIVILEGED_EXTRA], np.float32).reshape(-1, 3)
+            positions = tracked_positions(frame)
             targets.append(positions[:, :2].reshape(-1))
             settings.append(e["spatial_setting"])
     if not images:
