@@ -29,6 +29,7 @@ Batch structure (B = batch_size, h = action_horizon, D = model_action_dim, L = p
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -195,18 +196,48 @@ def _with_ids(sample: dict, raw: dict, include_ids: bool) -> dict:
     return sample
 
 
+# The environment grain's worker processes start with. They decode and transform on the host
+# and never need an accelerator; a spawned worker that imports JAX with the parent's platforms
+# would initialise the GPU and claim the parent's memory fraction: with three runs sharing a
+# card, their workers ran out of its memory and stopped the run (2026-12-24, H200).
+WORKER_ENV = {"JAX_PLATFORMS": "cpu"}
+
+
+@contextlib.contextmanager
+def _worker_environment():
+    """os.environ with WORKER_ENV while the iterator may start workers (they inherit it at
+    spawn), restored afterwards: the parent's JAX read its own platforms at import."""
+    saved = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 class Loader:
     """An iterator of batches whose position checkpoints as JSON bytes."""
 
     def __init__(self, iter_dataset: grain.IterDataset, description: dict):
         self._iter = iter(iter_dataset)
         self.description = description  # what the stream is; checked on set_state
+        # Workers start at the first batch and again after set_state.
+        self._workers_may_start = description.get("num_workers", 0) > 0
 
     def __iter__(self) -> Loader:
         return self
 
     def __next__(self) -> dict:
-        return next(self._iter)
+        if not self._workers_may_start:
+            return next(self._iter)
+        with _worker_environment():
+            batch = next(self._iter)
+        self._workers_may_start = False
+        return batch
 
     def get_state(self) -> bytes:
         """JSON bytes of the position (grain's iterator state) and the pipeline description."""
@@ -223,6 +254,7 @@ class Loader:
             }
             raise ValueError(f"loader state is for a different pipeline (saved, now): {diff}")
         self._iter.set_state(obj["grain"])
+        self._workers_may_start = self.description.get("num_workers", 0) > 0
 
     def close(self) -> None:
         close = getattr(self._iter, "close", None)

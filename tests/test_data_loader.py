@@ -2,10 +2,12 @@
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -248,6 +250,38 @@ def test_worker_processes_give_the_same_stream_and_restore(dataset):
     with pytest.raises(ValueError, match="different pipeline.*seed"):
         other.set_state(state)
     other.close()
+
+
+def _child_environments() -> list[dict[str, str]]:
+    """The environments of this process's live child processes, read from /proc."""
+    envs = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            if ppid != os.getpid():
+                continue
+            raw = (stat.parent / "environ").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+        envs.append(dict(kv.split("=", 1) for kv in raw.decode().split("\0") if "=" in kv))
+    return envs
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc")
+def test_worker_processes_start_without_the_accelerator(dataset, monkeypatch):
+    # A worker that imported JAX on the parent's GPU claimed its memory (three runs on a card).
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda,cpu")
+    kwargs = dict(batch_size=4, seed=2, augment=False, shard_index=0, shard_count=1, **COMMON)
+    loader = make_loader(dataset, num_workers=2, **kwargs)
+    try:
+        next(loader)
+        workers = [e for e in _child_environments() if "JAX_PLATFORMS" in e]
+    finally:
+        loader.close()
+    assert len(workers) >= 2
+    assert {e["JAX_PLATFORMS"] for e in workers} == {"cpu"}
+    assert os.environ["JAX_PLATFORMS"] == "cuda,cpu"  # the parent's own is restored
 
 
 def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp_path):

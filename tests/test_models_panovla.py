@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -200,6 +201,62 @@ def test_the_auxiliary_loss_on_the_action_expert_trains_the_route_from_the_views
     ]
     assert losses[1] > losses[0]
     np.testing.assert_allclose(losses[2] - losses[1], losses[1] - losses[0], rtol=1e-4)
+
+
+@pytest.mark.parametrize("method", ["pi05", "panovla"])
+def test_the_views_estimate_enters_the_state_without_its_gradient(method):
+    # The "views" head reads the image tokens before any layer; with aux_state_scale its
+    # estimate is what the state routes read in the padding dims, in training and sampling.
+    cfg = dataclasses.replace(
+        TINY, method=method, state_token=True, state_to_actions=True,
+        pano_aux_dim=6, pano_aux_weight=1.0, pano_aux_source="views", aux_state_scale=0.1,
+    )  # fmt: skip
+    model = PanoVLAModel(cfg)
+    params = _perturbed(model.init(jax.random.key(0), batch_size=2))
+    obs, actions = cfg.fake_observation(2), cfg.fake_actions(2)
+    obs = obs.replace(state=jax.random.normal(jax.random.key(5), obs.state.shape))
+
+    def context(p, o):
+        return nn.apply(lambda m: m.embed_context(o), model.module)({"params": p})
+
+    _, _, state, estimate = context(params, obs)
+    assert estimate.shape == (2, 6)
+    dims = slice(embodiment.STATE_DIM, embodiment.STATE_DIM + 6)
+    np.testing.assert_allclose(state[:, dims], estimate / 0.1, rtol=1e-5)
+    untouched = np.ones(cfg.action_dim, bool)
+    untouched[dims] = False
+    np.testing.assert_array_equal(state[:, untouched], obs.state[:, untouched])
+    # what the observation held in those dims (true positions, say) is never read
+    spoofed = obs.replace(state=obs.state.at[:, dims].add(3.0))
+    sample = jax.jit(model.sample_actions, static_argnums=3)
+    cached = sample(params, jax.random.key(3), obs, 4)
+    np.testing.assert_allclose(sample(params, jax.random.key(3), spoofed, 4), cached, atol=1e-6)
+    full = jax.jit(model.sample_actions_uncached, static_argnums=3)(
+        params, jax.random.key(3), obs, 4
+    )
+    np.testing.assert_allclose(np.asarray(cached), np.asarray(full), atol=2e-5, rtol=1e-5)
+    # the images move the chunk through the estimate too: with the head zeroed they move it less
+    other = obs.replace(images={c: -v for c, v in obs.images.items()})
+    head = {**params, "pano_aux_head": jax.tree.map(jnp.zeros_like, params["pano_aux_head"])}
+    moved = float(jnp.abs(sample(params, jax.random.key(3), other, 4) - cached).max())
+    base = sample(head, jax.random.key(3), obs, 4)
+    moved_without = float(jnp.abs(sample(head, jax.random.key(3), other, 4) - base).max())
+    assert moved > moved_without
+    # the flow loss does not train the head: its gradient comes from the auxiliary loss alone
+    target = jnp.arange(12.0).reshape(2, 6) / 4
+    flow_only = PanoVLAModel(dataclasses.replace(cfg, pano_aux_weight=0.0))
+    grads = jax.grad(flow_only.compute_loss)(
+        params, jax.random.key(1), obs, actions, pano_target=target
+    )
+    assert float(jnp.abs(grads["pano_aux_head"]["kernel"]).max()) == 0.0
+    grads = jax.grad(model.compute_loss)(
+        params, jax.random.key(1), obs, actions, pano_target=target
+    )
+    assert float(jnp.abs(grads["pano_aux_head"]["kernel"]).max()) > 0.0
+    with pytest.raises(ValueError, match="needs pano_aux_source 'views'"):
+        dataclasses.replace(cfg, pano_aux_source="actions")
+    with pytest.raises(ValueError, match="needs state_token or state_to_actions"):
+        dataclasses.replace(cfg, state_token=False, state_to_actions=False)
 
 
 @pytest.mark.slow

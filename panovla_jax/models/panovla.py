@@ -49,8 +49,9 @@ METHOD_PRESETS: dict[str, tuple[str, str | None]] = {
     "panovla_siglip": ("expert", "siglip"),
 }
 METHODS = tuple(METHOD_PRESETS)
-# Where ModelConfig.pano_aux_dim's head reads: the panorama expert's or the action expert's tokens.
-AUX_SOURCES = ("pano", "actions")
+# Where ModelConfig.pano_aux_dim's head reads: the panorama expert's or the action expert's
+# output tokens, or the image tokens the views give before any transformer layer.
+AUX_SOURCES = ("pano", "actions", "views")
 # Routes that add the panorama to the VLM's images.
 IMAGE_ROUTES = ("extra_image", "stacked_image")
 
@@ -95,7 +96,20 @@ class ModelConfig:
     # expert itself to fetch the targets' positions from the prefix through its attention, the
     # one route from the views to the actions, which the flow loss alone did not teach a VLM
     # trained from scratch (experiments/RESULTS.md, P16-P18).
+    # "views": the flattened image tokens, as the probe of experiments.probe_views reads one
+    # view (the local views' SigLIP tokens, and the token adapter's panorama tokens where the
+    # model has a panorama expert), the one source known before the layers run; see
+    # aux_state_scale.
     pano_aux_source: str = "pano"
+    # With pano_aux_source "views" and > 0: the head's estimate (metres) divided by this is
+    # written into the state's padding dims after its STATE_DIM real ones, where the
+    # privileged-state diagnostic puts the true positions (DataConfig.privileged_scale), so the
+    # policy reads its own estimate from the pixels through the state's route, the route on
+    # which the privileged policies approach while image policies given the same position in
+    # the action expert's tokens did not (experiments/RESULTS.md, P18-P19). The estimate
+    # enters without its gradient: the head and the views learn it from the auxiliary loss
+    # alone, as a probe would. 0: off (the paper's models).
+    aux_state_scale: float = 0.0
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     remat: bool = True  # rematerialise scanned layers in the backward pass
     remat_policy: str = "nothing_saveable"  # jax.checkpoint_policies name for the scanned layers
@@ -155,6 +169,21 @@ class ModelConfig:
                 f"pano_aux_dim with pano_aux_source 'pano' needs a panorama expert; "
                 f"{self.method} has none"
             )
+        if self.aux_state_scale:
+            if not (math.isfinite(self.aux_state_scale) and self.aux_state_scale > 0):
+                raise ValueError(f"aux_state_scale must be >= 0, got {self.aux_state_scale}")
+            if self.pano_aux_source != "views" or not self.pano_aux_dim:
+                raise ValueError(
+                    "aux_state_scale needs pano_aux_source 'views' and pano_aux_dim > 0, got "
+                    f"{self.pano_aux_source!r} and {self.pano_aux_dim}"
+                )
+            if not (self.state_token or self.state_to_actions):
+                raise ValueError("aux_state_scale needs state_token or state_to_actions to read it")
+            if embodiment.STATE_DIM + self.pano_aux_dim > self.action_dim:
+                raise ValueError(
+                    f"pano_aux_dim {self.pano_aux_dim} does not fit the state's padding "
+                    f"({self.action_dim} - {embodiment.STATE_DIM})"
+                )
         if not (math.isfinite(self.base_loss_weight) and self.base_loss_weight > 0):
             raise ValueError(f"base_loss_weight must be > 0, got {self.base_loss_weight}")
         if not 0 < self.real_action_dim <= self.action_dim:
@@ -323,18 +352,45 @@ class PanoVLA(nn.Module):
             masks.append(obs.pano_mask)
         return jnp.stack(images, axis=1), jnp.stack(masks, axis=1)
 
-    def embed_prefix(self, obs: Observation):
-        """→ tokens [b, t, d_vlm], input_mask [b, t], ar_mask [t]."""
+    def embed_views(self, obs: Observation):
+        """→ the VLM's image tokens [b, n·t_img, d_vlm] and their mask [b, n·t_img]."""
         images, image_masks = self._prefix_images(obs)
         img_tokens = self._siglip(images)  # [b, n, t_img, d]
         b, n, t_img, d = img_tokens.shape
-        img_tokens = img_tokens.reshape(b, n * t_img, d)
-        img_mask = jnp.repeat(image_masks, t_img, axis=1)
+        return img_tokens.reshape(b, n * t_img, d), jnp.repeat(image_masks, t_img, axis=1)
+
+    def embed_context(self, obs: Observation):
+        """Everything the action expert reads, embedded: (prefix, pano, state, estimate):
+        prefix = embed_prefix's triple; pano = embed_pano's triple or None without a panorama
+        expert; state [b, A] the padded state the state routes read (with aux_state_scale the
+        views' estimate in its padding dims); estimate [b, pano_aux_dim] the "views" head's
+        reading, or None with another source."""
+        cfg = self.config
+        views = self.embed_views(obs)
+        pano = self.embed_pano(obs) if cfg.uses_pano_expert else None
+        state, estimate = obs.state, None
+        if cfg.pano_aux_dim and cfg.pano_aux_source == "views":
+            flat = [views[0].reshape(views[0].shape[0], -1)]
+            if pano is not None:
+                flat.append(pano[0].reshape(pano[0].shape[0], -1))
+            estimate = self.pano_aux_head(jnp.concatenate(flat, axis=1).astype(jnp.float32))
+            if cfg.aux_state_scale:
+                dims = slice(embodiment.STATE_DIM, embodiment.STATE_DIM + cfg.pano_aux_dim)
+                written = jax.lax.stop_gradient(estimate) / cfg.aux_state_scale
+                state = state.at[:, dims].set(written.astype(state.dtype))
+        return self.embed_prefix(obs, views, state), pano, state, estimate
+
+    def embed_prefix(self, obs: Observation, views=None, state=None):
+        """→ tokens [b, t, d_vlm], input_mask [b, t], ar_mask [t]. views: embed_views' pair
+        (computed here if None); state [b, A] for the state token (obs.state if None)."""
+        img_tokens, img_mask = self.embed_views(obs) if views is None else views
+        b = img_tokens.shape[0]
         txt_tokens = self.PaliGemma.llm.embed(obs.tokenized_prompt)
         parts = [img_tokens.astype(txt_tokens.dtype), txt_tokens]
         masks = [img_mask, obs.tokenized_prompt_mask]
         if self.config.state_token:
-            parts.append(self.state_proj(obs.state)[:, None, :].astype(txt_tokens.dtype))
+            state = obs.state if state is None else state
+            parts.append(self.state_proj(state)[:, None, :].astype(txt_tokens.dtype))
             masks.append(jnp.ones((b, 1), bool))
         tokens = jnp.concatenate(parts, axis=1)
         input_mask = jnp.concatenate(masks, axis=1)
@@ -413,11 +469,11 @@ class PanoVLA(nn.Module):
         prediction [b, pano_aux_dim] from the mean output token of the expert
         ``pano_aux_source`` names."""
         dtype = jnp.dtype(self.config.dtype)
-        prefix, prefix_mask, prefix_ar = self.embed_prefix(obs)
-        suffix, suffix_mask, suffix_ar, cond = self.embed_suffix(noisy_actions, time, obs.state)
+        (prefix, prefix_mask, prefix_ar), pano, state, estimate = self.embed_context(obs)
+        suffix, suffix_mask, suffix_ar, cond = self.embed_suffix(noisy_actions, time, state)
         blocks = [(prefix, prefix_mask, prefix_ar)]
-        if self.config.uses_pano_expert:
-            blocks.append(self.embed_pano(obs))
+        if pano is not None:
+            blocks.append(pano)
         blocks.append((suffix, suffix_mask, suffix_ar))
         input_mask = jnp.concatenate([m for _, m, _ in blocks], axis=1)
         ar_mask = jnp.concatenate([a for _, _, a in blocks], axis=0)
@@ -442,6 +498,8 @@ class PanoVLA(nn.Module):
         velocity = self.project_actions(outputs[1])
         if not return_pano_aux:
             return velocity
+        if estimate is not None:
+            return velocity, estimate
         read = outputs[2] if self.config.pano_aux_source == "pano" else outputs[1]
         mean = read.astype(jnp.float32).mean(axis=1)  # [b, d_pano or d_act]
         return velocity, self.pano_aux_head(mean)
@@ -549,20 +607,22 @@ class PanoVLAModel:
         return aux
 
     def encode_context(self, params: dict, observation: Observation):
-        """Prefix (and panorama block) into the KV cache: (kv_cache, context_mask [b, s])."""
+        """Prefix (and panorama block) into the KV cache: (kv_cache, context_mask [b, s],
+        state [b, A]), the state the action expert reads (the observation's, with
+        aux_state_scale the views' estimate in its padding dims)."""
         module = self.inference_module
         variables = {"params": params}
         dtype = jnp.dtype(self.config.dtype)
 
         def run(mdl: PanoVLA):
-            prefix, prefix_mask, prefix_ar = mdl.embed_prefix(observation)
+            (prefix, prefix_mask, prefix_ar), pano_block, state, _ = mdl.embed_context(observation)
             mask = gemma.make_attn_mask(prefix_mask, prefix_ar)
             positions = gemma.positions_from_mask(prefix_mask)
             experts = [prefix.astype(dtype), None] + [None] * self.config.uses_pano_expert
             _, cache = mdl.llm(experts, positions, mask, [None] * len(experts))
             context_mask = prefix_mask
-            if self.config.uses_pano_expert:
-                pano, pano_mask, pano_ar = mdl.embed_pano(observation)
+            if pano_block is not None:
+                pano, pano_mask, pano_ar = pano_block
                 both_mask = jnp.concatenate([prefix_mask, pano_mask], axis=1)
                 both_ar = jnp.concatenate([prefix_ar, pano_ar], axis=0)
                 n = pano.shape[1]
@@ -572,7 +632,7 @@ class PanoVLAModel:
                     [None, None, pano.astype(dtype)], positions, mask, [None] * 3, cache
                 )
                 context_mask = both_mask
-            return cache, context_mask
+            return cache, context_mask, state
 
         return nn.apply(run, module)(variables)
 
@@ -636,7 +696,7 @@ class PanoVLAModel:
         """
         cfg = self.config
         b = observation.batch_size
-        kv_cache, context_mask = self.encode_context(params, observation)
+        kv_cache, context_mask, state = self.encode_context(params, observation)
         x = noise_scale * jax.random.normal(rng, (b, cfg.action_horizon, cfg.action_dim))
         dt = -1.0 / num_steps
         mods = None
@@ -648,9 +708,7 @@ class PanoVLAModel:
             step_mods = None
             if mods is not None:
                 step_mods = {k: (m[i] if k == "final_norm" else m[:, i]) for k, m in mods.items()}
-            v = self.denoise_step(
-                params, kv_cache, context_mask, x, time, step_mods, observation.state
-            )
+            v = self.denoise_step(params, kv_cache, context_mask, x, time, step_mods, state)
             return x + dt * self._pin_padding(v, x, time)
 
         return jax.lax.fori_loop(0, num_steps, body, x, unroll=num_steps if cfg.flow_unroll else 1)
