@@ -49,6 +49,14 @@ _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_RE
 _REDUCED[8] = cv2.IMREAD_REDUCED_COLOR_8
 
 
+def roundtrip_image(rgb: np.ndarray, image_format: str, jpeg_quality: int = 95) -> np.ndarray:
+    """[h, w, 3] uint8 RGB → the same image as a dataset recorded in ``image_format`` would
+    read it back: JPEG's artifacts at ``jpeg_quality``; PNG is lossless, so the image itself."""
+    if image_format == "png":
+        return rgb
+    return decode_image(encode_image(rgb, image_format, jpeg_quality))
+
+
 def decode_image(data: bytes, reduce: int = 1) -> np.ndarray:
     """Decode JPEG/PNG bytes to a [h, w, 3] uint8 RGB image, optionally at 1/reduce size
     (reduce in 1, 2, 4, 8; sides round up); raises RecordError if unreadable."""

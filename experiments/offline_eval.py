@@ -145,7 +145,8 @@ def summarise(rows: list[dict], threshold: float) -> dict:
 
 def evaluate_checkpoint(checkpoint: str, ds: Dataset, *, stride: int, threshold: float,
                         batch: int, progress: bool = True) -> dict:  # fmt: skip
-    policy = policies.load_policy(checkpoint)
+    # The held-out frames are read back from their dataset: the codec is in them already.
+    policy = policies.load_policy(checkpoint, images_as_stored=True)
     privileged = wants_privileged(policy, ds)
     horizon = policy.config.action_horizon
     plan = list(queries(ds, stride))

@@ -7,6 +7,7 @@ A run directory (``runs/<name>``; ``experiments.train`` and ``experiments.import
   <run>/checkpoints/<step>/...   Orbax params, opt_state, meta (``training.checkpoint``)
   <run>/assets/norm_stats.json   what inference needs beside the weights: the norm stats
   <run>/assets/tokenizer.model   and the SentencePiece prompt tokenizer
+  <run>/assets/image_codec.json  how the training images were stored (image_format, jpeg_quality)
 
 Norm stats resolve from an explicit file, else the checkpoint's meta, else the run's
 ``assets/norm_stats.json``, else the config's ``data.norm_stats`` / ``<dataset>/norm_stats.json``;
@@ -23,6 +24,14 @@ tiny debug models), where every prompt is truncated as in training.
 
 The serving transforms are training's ``InputTransform`` (no augmentation) and
 ``OutputTransform``; the policy's raw observation keys are the server's (``"prompt"``).
+
+Serving first stores each raw image as the training set stored its frames and reads it back
+(``data_pipeline.records.roundtrip_image``): a policy trained on decoded JPEG frames otherwise
+meets images without the codec's artifacts, and the CPU-size policies did not survive that (a
+view-based position estimate moved by up to 90 cm between a recorded frame and the same
+frame rendered afresh; experiments/RESULTS.md, 2026-12-24). The codec resolves from the run's
+``assets/image_codec.json``, else the config's ``<dataset>/manifest.json``; none (the images
+as they come) for the synthetic set or where neither exists.
 """
 
 from __future__ import annotations
@@ -36,7 +45,8 @@ import jax
 import numpy as np
 
 from data_pipeline.loader import TOKENIZER_NAME
-from data_pipeline.manifest import NORM_STATS_NAME
+from data_pipeline.manifest import NORM_STATS_NAME, DatasetError, read_manifest
+from data_pipeline.records import IMAGE_FORMATS, roundtrip_image
 from data_pipeline.transforms import (
     InputTransform,
     NormStats,
@@ -60,6 +70,7 @@ from panovla_jax.training.config import TrainConfig
 
 CHECKPOINTS = "checkpoints"  # Orbax step directories of the run
 ASSETS = "assets"  # beside the checkpoints: what inference needs besides the weights
+IMAGE_CODEC_NAME = "image_codec.json"  # in ASSETS: {"image_format", "jpeg_quality"}
 IMPORT_FILE = "import.json"  # provenance of an imported (π0.5) run
 
 
@@ -79,16 +90,52 @@ def run_dir_of(checkpoint: str | Path) -> Path:
 
 
 def write_assets(
-    run_dir: str | Path, norm_stats: dict[str, NormStats], tokenizer: str | Path | None
+    run_dir: str | Path,
+    norm_stats: dict[str, NormStats],
+    tokenizer: str | Path | None,
+    image_codec: dict | None = None,
 ) -> Path:
-    """``<run>/assets``: the norm stats and (when the file exists) a copy of the tokenizer."""
+    """``<run>/assets``: the norm stats, (when the file exists) a copy of the tokenizer and
+    (when given) the training images' codec ({"image_format", "jpeg_quality"})."""
     assets = Path(run_dir) / ASSETS
     assets.mkdir(parents=True, exist_ok=True)
     stats_json = {k: v.to_json() for k, v in norm_stats.items()}
     (assets / NORM_STATS_NAME).write_text(json.dumps({"norm_stats": stats_json}, indent=1))
     if tokenizer and Path(tokenizer).is_file():
         shutil.copyfile(tokenizer, assets / TOKENIZER_NAME)
+    if image_codec is not None:
+        (assets / IMAGE_CODEC_NAME).write_text(json.dumps(image_codec))
     return assets
+
+
+def dataset_image_codec(cfg: TrainConfig) -> dict | None:
+    """How ``cfg.data.dataset`` stores its frames, {"image_format", "jpeg_quality"}; None for
+    the synthetic set or a dataset root that is not there."""
+    if cfg.data.source != "dataset" or not cfg.data.dataset:
+        return None
+    try:
+        manifest = read_manifest(cfg.data.dataset)
+    except DatasetError:
+        return None
+    return {k: manifest[k] for k in ("image_format", "jpeg_quality")}
+
+
+def resolve_image_codec(cfg: TrainConfig, run_dir: Path) -> tuple[dict | None, str]:
+    """(the training images' codec or None, where it came from); see the module docstring."""
+    path = run_dir / ASSETS / IMAGE_CODEC_NAME
+    if path.is_file():
+        try:
+            codec = json.loads(path.read_text())
+            fmt, quality = codec["image_format"], int(codec["jpeg_quality"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise PolicyError(f"{path}: not an image codec ({e})") from None
+        if fmt not in IMAGE_FORMATS or not 1 <= quality <= 100:
+            raise PolicyError(f"{path}: image_format {fmt!r}, jpeg_quality {quality} unknown")
+        return {"image_format": fmt, "jpeg_quality": quality}, str(path)
+    codec = dataset_image_codec(cfg)
+    if codec is not None:
+        return codec, str(Path(cfg.data.dataset) / "manifest.json")
+    return None, "none (the images as they come)"
 
 
 def tiny_tokenizer(out_dir: str | Path) -> Path:
@@ -189,12 +236,26 @@ class ServingInputTransform:
     reads, is ``"instruction"``: this is the one place the name changes.
     """
 
-    def __init__(self, transform: InputTransform, privileged: bool = False):
+    def __init__(
+        self, transform: InputTransform, privileged: bool = False, image_codec: dict | None = None
+    ):
         self.transform = transform
         # The run read the objects' positions (data.privileged_state): without them it would
         # see zeros in their dims and act as if blind, so their absence is refused; a run
         # trained without them never learned those dims, so positions sent to it are dropped.
         self.privileged = privileged
+        # The training images' codec (module docstring), applied to every raw image at the
+        # size it comes in, as the recorder applied it to the camera's frames; None: none.
+        self.image_codec = image_codec
+
+    def _as_stored(self, image: np.ndarray) -> np.ndarray:
+        if self.image_codec is None:
+            return image
+        return roundtrip_image(
+            np.ascontiguousarray(image, np.uint8),
+            self.image_codec["image_format"],
+            self.image_codec["jpeg_quality"],
+        )
 
     def __call__(self, raw: dict) -> dict:
         privileged = raw.get("privileged") if self.privileged else None
@@ -205,8 +266,8 @@ class ServingInputTransform:
             )
         sample = self.transform(
             {
-                "images": raw["images"],
-                "pano": raw["pano"],
+                "images": {c: self._as_stored(v) for c, v in raw["images"].items()},
+                "pano": self._as_stored(raw["pano"]),
                 "state": raw["state"],
                 "instruction": raw["prompt"],
                 "privileged": privileged,
@@ -223,11 +284,13 @@ def build_transforms(
     privileged_scale: float = 1.0,
     privileged: bool = False,
     hidden_cameras: tuple[str, ...] = (),
+    image_codec: dict | None = None,
 ) -> tuple[ServingInputTransform, OutputTransform]:
     """The serving transforms: training's InputTransform without augmentation, OutputTransform.
     hidden_state: the run's data.hidden_state (state dims the model was trained without);
     privileged_scale and privileged: its data.privileged_scale and data.privileged_state;
-    hidden_cameras: its data.hidden_cameras."""
+    hidden_cameras: its data.hidden_cameras; image_codec: its training images' codec
+    (:func:`resolve_image_codec`), None to pass images as they come."""
     path = Path(tokenizer_path)
     if not path.is_file():
         raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
@@ -251,7 +314,7 @@ def build_transforms(
         privileged_scale=privileged_scale,
         hidden_cameras=tuple(hidden_cameras),
     )
-    return ServingInputTransform(transform, privileged), OutputTransform(norm_stats)
+    return ServingInputTransform(transform, privileged, image_codec), OutputTransform(norm_stats)
 
 
 def prompts_can_fit(tokenizer: PromptTokenizer, max_len: int) -> bool:
@@ -263,10 +326,15 @@ def prompts_can_fit(tokenizer: PromptTokenizer, max_len: int) -> bool:
 
 
 def make_transforms_factory(
-    checkpoint: str | Path, norm_stats: str | None = None, tokenizer: str | None = None
+    checkpoint: str | Path,
+    norm_stats: str | None = None,
+    tokenizer: str | None = None,
+    images_as_stored: bool = False,
 ):
     """``make_transforms(meta, model_config)`` for ``panovla_jax.policy.load_policy`` of
     ``checkpoint``, with optional overrides of the norm stats and tokenizer files.
+    ``images_as_stored``: the observations' images come read back from a dataset already
+    (offline evaluation), so the training set's codec is not applied again.
 
     The factory records where the stats and the tokenizer came from in ``.sources``.
     """
@@ -280,14 +348,18 @@ def make_transforms_factory(
             raise PolicyError(f"checkpoint meta holds no usable config: {e}") from None
         stats, stats_source = resolve_norm_stats(meta, cfg, norm_stats, run_dir)
         tok, tok_source = resolve_tokenizer(cfg, tokenizer, run_dir)
+        codec, codec_source = resolve_image_codec(cfg, run_dir)
+        if images_as_stored:
+            codec, codec_source = None, "none (the images come read back from a dataset)"
         sources.update(
-            norm_stats=stats_source, tokenizer=tok_source, name=cfg.name,
+            norm_stats=stats_source, tokenizer=tok_source, name=cfg.name, image_codec=codec,
+            image_codec_source=codec_source,
             privileged_state=cfg.data.privileged_state, hidden_state=cfg.data.hidden_state,
             hidden_cameras=cfg.data.hidden_cameras,
         )  # fmt: skip
         input_t, output_t = build_transforms(
             stats, model, tok, cfg.data.hidden_state, cfg.data.privileged_scale,
-            cfg.data.privileged_state, cfg.data.hidden_cameras,
+            cfg.data.privileged_state, cfg.data.hidden_cameras, codec,
         )  # fmt: skip
         sources["prompts_truncated"] = not input_t.transform.tokenizer.strict
         return input_t, output_t
@@ -308,10 +380,12 @@ def load_policy(
     num_steps: int = 10,
     noise_scale: float = 1.0,
     seed: int = 0,
+    images_as_stored: bool = False,
 ) -> Policy:
     """A run's policy with its training transforms (not yet warm); metadata says what was
-    loaded (checkpoint, step, config name, norm-stats and tokenizer sources)."""
-    factory = make_transforms_factory(checkpoint, norm_stats, tokenizer)
+    loaded (checkpoint, step, config name, norm-stats, tokenizer and image-codec sources).
+    ``images_as_stored``: see :func:`make_transforms_factory`."""
+    factory = make_transforms_factory(checkpoint, norm_stats, tokenizer, images_as_stored)
     policy = load_policy_with(
         checkpoint, factory, step=step, num_steps=num_steps, noise_scale=noise_scale, seed=seed
     )
@@ -323,6 +397,9 @@ def load_policy(
         privileged_state=factory.sources["privileged_state"],
         hidden_state=list(factory.sources["hidden_state"]),
         hidden_cameras=list(factory.sources["hidden_cameras"]),
+        # How raw images are stored and read back before the transforms (module docstring).
+        image_codec=factory.sources["image_codec"],
+        image_codec_source=factory.sources["image_codec_source"],
         # True only for a model too short for any prompt with its state (see prompts_can_fit).
         prompts_truncated=factory.sources["prompts_truncated"],
     )

@@ -82,7 +82,9 @@ def run(
     if stats is not None:
         norm_stats = {k: v.to_json() for k, v in stats.items()}
         if jax.process_index() == 0:
-            policies.write_assets(run_dir, stats, policies.dataset_tokenizer(cfg))
+            policies.write_assets(
+                run_dir, stats, policies.dataset_tokenizer(cfg), policies.dataset_image_codec(cfg)
+            )
     elif cfg.data.source == "synthetic" and jax.process_index() == 0:
         policies.write_synthetic_tokenizer(run_dir)  # so the run serves as it is
     ckpt_dir = run_dir / policies.CHECKPOINTS

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from data_pipeline.records import roundtrip_image
 from experiments import policies
 from experiments.policies import build_transforms
 from panovla_jax import embodiment
@@ -355,3 +356,48 @@ def test_a_privileged_run_refuses_an_observation_without_its_positions(tokenizer
     np.testing.assert_array_equal(
         runs["plain"].infer(pos)["actions"], runs["plain"].infer(obs)["actions"]
     )
+
+
+def test_a_run_serves_images_as_its_training_set_stored_them(tokenizer, tmp_path):
+    # A tiny policy trained on decoded JPEG frames read raw renders of the same scene
+    # differently (a position estimate moved by up to 90 cm): serving stores each raw image
+    # as the training set did and reads it back before the transforms.
+    run = support.write_checkpoint(
+        tmp_path / "run", support.train_config(tokenizer=tokenizer),
+        support.random_params(support.MODEL), support.norm_stats(), step=1,
+    )  # fmt: skip
+    plain = policies.load_policy(str(run))  # its config names no dataset: images as they come
+    assert plain.metadata["image_codec"] is None
+    codec_file = run / policies.ASSETS / policies.IMAGE_CODEC_NAME
+    codec_file.parent.mkdir(exist_ok=True)
+    codec_file.write_text('{"image_format": "jpeg", "jpeg_quality": 50}')
+    coded = policies.load_policy(str(run))
+    assert coded.metadata["image_codec"] == {"image_format": "jpeg", "jpeg_quality": 50}
+    assert coded.metadata["image_codec_source"] == str(codec_file)
+    obs = support.raw_observation(0)
+    stored = {
+        **obs,
+        "images": {c: roundtrip_image(v, "jpeg", 50) for c, v in obs["images"].items()},
+        "pano": roundtrip_image(obs["pano"], "jpeg", 50),
+    }
+    got = coded._input_transform(obs)
+    want = plain._input_transform(stored)
+    raw = plain._input_transform(obs)
+    for c in obs["images"]:
+        np.testing.assert_array_equal(got["images"][c], want["images"][c])
+        assert not np.array_equal(got["images"][c], raw["images"][c])
+    np.testing.assert_array_equal(got["pano"], want["pano"])
+    # a lossless training set changes nothing
+    codec_file.write_text('{"image_format": "png", "jpeg_quality": 95}')
+    lossless = policies.load_policy(str(run))._input_transform(obs)
+    for c in obs["images"]:
+        np.testing.assert_array_equal(lossless["images"][c], raw["images"][c])
+    # frames read back from a dataset (offline evaluation) are not stored a second time
+    codec_file.write_text('{"image_format": "jpeg", "jpeg_quality": 50}')
+    offline = policies.load_policy(str(run), images_as_stored=True)
+    assert offline.metadata["image_codec"] is None
+    for c in obs["images"]:
+        np.testing.assert_array_equal(offline._input_transform(obs)["images"][c], raw["images"][c])
+    codec_file.write_text('{"image_format": "webp", "jpeg_quality": 95}')
+    with pytest.raises(policies.PolicyError, match=r"image_codec.json: image_format 'webp'"):
+        policies.load_policy(str(run))
