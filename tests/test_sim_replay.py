@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from data_pipeline import Dataset
+from data_pipeline.manifest import read_manifest
+from data_pipeline.records import roundtrip_image
 from data_pipeline.replay import EXECUTED_ACTION_EXTRA, ReplayPolicy, reset_key_data
 from data_pipeline.stats import compute_norm_stats
 from experiments import collect
@@ -17,14 +19,19 @@ from sim.twin_rollout import TwinClosedLoop
 
 
 @pytest.fixture(scope="module")
-def move_pen_episodes(tmp_path_factory):
+def move_pen_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("replay") / "data"
     rc = collect.main(
         ["--task", "move_pen", "--episodes", "3", "--out", str(root), "--image-size", "8",
          "--pano-height", "8"]
     )  # fmt: skip
     assert rc == 0
-    ds = Dataset(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def move_pen_episodes(move_pen_root):
+    ds = Dataset(move_pen_root)
     return [ds.episode(i) for i in range(ds.num_episodes)], compute_norm_stats(
         ds, action_horizon=16, progress=False
     )
@@ -110,3 +117,27 @@ def test_collect_names_a_malformed_action_noise(tmp_path, capsys):
                       "--detour", "0.5"])  # fmt: skip
     assert "--detour must be in [0, 0.1]" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_the_closed_loops_views_reach_a_policy_as_its_training_frames_did(
+    move_pen_root, move_pen_episodes
+):
+    # Rendered afresh from a recorded reset key, a view differs from the recorded frame by the
+    # recording codec's artifacts alone: stored and read back as the dataset stores frames
+    # (what serving does, experiments.policies), it is that frame exactly.
+    episodes, _ = move_pen_episodes
+    manifest = read_manifest(move_pen_root)
+    codec = manifest["image_format"], manifest["jpeg_quality"]
+    # collect's and evaluate's ERP: stitched from the dual fisheye, as on the robot
+    loop = TwinClosedLoop(
+        "move_pen", num_envs=1, image_size=8, pano_height=8, pano_source="fisheye"
+    )
+    for e in episodes:
+        loop.envs[0].reset(jax.random.wrap_key_data(reset_key_data(e)), e.spatial_setting)
+        obs = loop.observe()
+        pairs = [(obs["images"][c][0], e.images[c][0]) for c in embodiment.LOCAL_CAMERAS]
+        pairs.append((obs["pano"][0], e.pano[0]))
+        for rendered, recorded in pairs:
+            assert rendered.shape == recorded.shape
+            np.testing.assert_array_equal(roundtrip_image(rendered, *codec), recorded)
+        assert any(not np.array_equal(r, rec) for r, rec in pairs)  # the artifacts are there
