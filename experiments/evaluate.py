@@ -11,6 +11,11 @@
     chunk execution and action clipping a trained policy goes through: the check that the
     evaluation path reproduces the expert (experiments/RESULTS.md).
 
+`--positions-from RUN` and `--position-noise METRES` (twin, a privileged-state policy): the policy
+reads RUN's position estimate from the views, or the true positions with Gaussian noise per query,
+instead of the true ones: how precise a position a policy that can use one needs, and whether
+the views give it (``sim.closed_loops.PositionSource``; experiments/RESULTS.md, 2026-12-24).
+
 `--backend mjx` steps batched MJX envs (jitted; the GPU path), `--backend twin` steps as many
 plain-MuJoCo twins in lockstep with batched cameras (`sim.twin_rollout`; the CPU path: MJX
 compiles for minutes per batch shape on a CPU); `auto` picks twin on a CPU, mjx elsewhere.
@@ -51,8 +56,9 @@ from data_pipeline.replay import (
 )
 from data_pipeline.transforms import load_norm_stats
 from experiments import policies
+from experiments.policies import load_policy
 from sim import metrics
-from sim.closed_loops import closed_loop, policy_fn_for
+from sim.closed_loops import PositionSource, closed_loop, policy_fn_for
 from sim.render import PANO_SOURCES
 from sim.tasks import get_task
 
@@ -85,6 +91,7 @@ def evaluate_policy(
     pano_source: str = "direct",
     layouts: dict[str, list] | None = None,
     ensemble: float | None = None,
+    positions: PositionSource | None = None,
 ) -> dict:
     """Every trial of every setting of one task, for one policy (``label`` names it in the
     results: its run directory, or ``random:<config>``).
@@ -93,7 +100,9 @@ def evaluate_policy(
     ``seed`` (twin only; :func:`dataset_layouts`), e.g. a training set's own layouts, which
     tells fitting from generalisation.
     ensemble: execute the temporal ensemble of overlapping chunks with this decay rate
-    (``TwinClosedLoop.run_from``; twin only) instead of each chunk's actions in order."""
+    (``TwinClosedLoop.run_from``; twin only) instead of each chunk's actions in order.
+    positions: what a privileged-state policy reads in place of the true positions
+    (:class:`sim.closed_loops.PositionSource`); its summary goes into the results."""
     if layouts is not None and backend != "twin":
         raise ValueError("layouts from a dataset are evaluated with --backend twin")
     if ensemble is not None and backend != "twin":
@@ -102,6 +111,13 @@ def evaluate_policy(
     cfg = policy.config
     fn = policy_fn_for(policy)
     privileged = bool(policy.metadata.get("privileged_state", False))
+    if positions is not None:
+        if not privileged:
+            raise ValueError(
+                f"{label}: --positions-from and --position-noise replace a privileged-state "
+                "policy's positions; this run was trained without them"
+            )
+        fn = positions.wrap(fn)
     stage_names = get_task(task).stages
     completed, groups, frames = [], [], []
     timing = {"policy_s": 0.0, "sim_s": 0.0, "render_s": 0.0, "env_steps": 0}
@@ -141,7 +157,7 @@ def evaluate_policy(
     # Pooled over every trial of every setting exactly as sim.metrics defines it ("all").
     by_setting = metrics.evaluate_by_group(np.concatenate(completed), stage_names, groups)
     overall = by_setting.pop("all")
-    return {
+    out = {
         "checkpoint": str(label),
         "method": cfg.method,
         "task": task,
@@ -150,6 +166,9 @@ def evaluate_policy(
         "timing": {**timing, "warm": warm} if warm["env_steps"] else timing,
         "frames": frames,
     }
+    if positions is not None:
+        out["positions"] = positions.summary()
+    return out
 
 
 def dataset_layouts(dataset: str, task: str, settings: list[str], per_setting: int) -> dict:
@@ -328,6 +347,9 @@ def run(args) -> list[dict]:
             r["protocol"] = "replay"
             task_results.append(r)
         counts = trial_counts(task, settings, args)
+        estimator = None
+        if args.positions_from and policies:
+            estimator = load_policy(args.positions_from)
         layouts = None
         if args.layouts_from and policies:
             layouts = dataset_layouts(args.layouts_from, task, settings, max(counts.values()))
@@ -348,6 +370,11 @@ def run(args) -> list[dict]:
                 pano_source=args.pano_source,
                 layouts=layouts,
                 ensemble=args.ensemble,
+                positions=(
+                    PositionSource(estimator, args.position_noise, seed=args.seed)
+                    if estimator is not None or args.position_noise
+                    else None
+                ),
             )
             r["wall_s"] = time.time() - t0
             r["protocol"] = protocol_name(args)
@@ -412,6 +439,16 @@ def main(argv=None) -> int:
         help="the ERP stitched from the dual fisheye (as collect's default) or ray-cast directly",
     )
     p.add_argument(
+        "--positions-from", metavar="CHECKPOINT",
+        help="a privileged-state policy reads this run's position estimate from the views "
+        "(its auxiliary head, e.g. model.pano_aux_source=views) instead of the true "
+        "positions; twin",
+    )  # fmt: skip
+    p.add_argument(
+        "--position-noise", type=float, default=0.0, metavar="METRES",
+        help="Gaussian noise per query on the x, y a privileged-state policy reads; twin",
+    )  # fmt: skip
+    p.add_argument(
         "--layouts-from", metavar="DATASET",
         help="start each trial from a recorded episode's reset key (e.g. the training set's:"
         " fitting vs generalisation); twin backend",
@@ -424,6 +461,13 @@ def main(argv=None) -> int:
         p.error(f"--noise-scale must be finite and >= 0, got {args.noise_scale}")
     if args.ensemble is not None and not math.isfinite(args.ensemble):
         p.error(f"--ensemble must be finite, got {args.ensemble}")
+    if not (math.isfinite(args.position_noise) and args.position_noise >= 0):
+        p.error(f"--position-noise must be finite and >= 0 metres, got {args.position_noise}")
+    if (args.positions_from or args.position_noise) and not args.checkpoint:
+        p.error("--positions-from and --position-noise apply to --checkpoint policies")
+    if args.positions_from and not Path(args.positions_from).exists():
+        print(f"error: no checkpoint directory {args.positions_from}", file=sys.stderr)
+        return 2
     if args.layouts_from and args.replay:
         p.error("--layouts-from is for policies; --replay already uses its dataset's layouts")
     for ckpt in list(args.checkpoint or ()) + ([args.replay] if args.replay else []):
@@ -445,6 +489,12 @@ def main(argv=None) -> int:
             f"{Path(r['checkpoint']).name}: {t['env_steps']} env-steps, policy {t['policy_s']:.1f}"
             f" s, sim {t['sim_s']:.1f} s, render {t['render_s']:.1f} s"
         )
+        if "positions" in r:
+            q = r["positions"]
+            print(
+                f"  positions read: {q['estimator'] or 'the true ones'}, noise {q['noise_m']} m;"
+                f" planar error median {q['error_cm_median']:.1f} cm over {q['queries']} queries"
+            )
         if "warm" in t:
             w = t["warm"]
             print(

@@ -186,3 +186,105 @@ def test_ensembling_is_refused_where_it_is_not_implemented(tiny_run, tmp_path, c
     assert "--ensemble" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         evaluate.main([*argv, "--ensemble", "nan"])
+
+
+class _Estimator:
+    """A stand-in for a run with a views head: the same positions for every observation."""
+
+    metadata = {"checkpoint": "estimator"}
+
+    def __init__(self, positions):
+        self.positions, self.calls = np.asarray(positions, np.float32), 0
+
+    def auxiliary_positions(self, raws):
+        self.calls += 1
+        assert {"images", "pano", "state", "prompt"} <= set(raws[0])
+        return np.tile(self.positions, (len(raws), 1))
+
+
+def _privileged_obs(n):
+    rng = np.random.default_rng(0)
+    return {
+        "images": {"front": np.zeros((n, 4, 4, 3), np.uint8)},
+        "pano": np.zeros((n, 4, 8, 3), np.uint8),
+        "state": np.zeros((n, 17), np.float32),
+        "prompt": ["move the pen"] * n,
+        "privileged": rng.uniform(-1, 1, (n, 6)).astype(np.float32),
+    }
+
+
+def test_a_position_source_replaces_what_a_privileged_policy_reads():
+    from sim.closed_loops import PositionSource
+
+    seen = []
+
+    def policy_fn(obs):
+        seen.append(obs["privileged"])
+        return np.zeros((len(obs["state"]), 4, 17))
+
+    obs = _privileged_obs(3)
+    est = _Estimator([0.5, 0.1, 0.37, 0.9, -0.2, 0.36])
+    source = PositionSource(est)
+    source.wrap(policy_fn)(obs)
+    np.testing.assert_array_equal(seen[-1], np.tile(est.positions, (3, 1)))
+    np.testing.assert_allclose(
+        source.errors_m[-1], np.linalg.norm(obs["privileged"][:, :2] - [0.5, 0.1], axis=1)
+    )
+    assert source.summary()["estimator"] == "estimator" and source.summary()["queries"] == 3
+    # Noise moves x and y by about its std and leaves the heights alone.
+    noisy = PositionSource(noise_m=0.05, seed=1)
+    big = _privileged_obs(4000)
+    noisy.wrap(policy_fn)(big)
+    delta = seen[-1] - big["privileged"]
+    np.testing.assert_array_equal(delta[:, 2::3], 0.0)
+    assert 0.045 < delta[:, [0, 1, 3, 4]].std() < 0.055
+    assert 5.0 < noisy.summary()["error_cm_median"] < 7.0  # Rayleigh: 1.18 σ
+    with pytest.raises(ValueError, match="privileged=True"):
+        noisy.wrap(policy_fn)({k: v for k, v in obs.items() if k != "privileged"})
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        PositionSource(noise_m=-0.1)
+
+
+def test_position_options_are_refused_where_they_mean_nothing(tiny_run, tmp_path, capsys):
+    argv = ["--checkpoint", str(tiny_run), "--task", "move_pen", "--out", str(tmp_path / "o")]
+    with pytest.raises(SystemExit):
+        evaluate.main([*argv, "--position-noise", "-1"])
+    assert "--position-noise must be finite" in capsys.readouterr().err
+    assert evaluate.main([*argv, "--positions-from", str(tmp_path / "nope")]) == 2
+    assert "no checkpoint directory" in capsys.readouterr().err
+    # tiny_run was trained without the positions: there is nothing to replace
+    flags = "--setting left --trials 1 --envs 1 --max-steps 4 --backend twin --video-envs 0"
+    assert evaluate.main([*argv, "--position-noise", "0.05", *flags.split()]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trained without them" in err[0]
+
+
+@pytest.mark.slow  # two closed loops of a privileged run
+@pytest.mark.timeout(400)
+def test_a_privileged_run_is_evaluated_on_noisy_or_estimated_positions(tmp_path):
+    import dataclasses
+
+    tok = support.make_tokenizer(tmp_path)
+    base = support.train_config(dataclasses.replace(support.MODEL, state_token=True), tokenizer=tok)
+    priv = dataclasses.replace(base, data=dataclasses.replace(base.data, privileged_state=True))
+    priv_run = support.write_checkpoint(
+        tmp_path / "priv", priv, support.random_params(priv.model), support.norm_stats()
+    )
+    views = dataclasses.replace(
+        support.MODEL, method="pi05", state_token=True, pano_aux_dim=6, pano_aux_weight=1.0,
+        pano_aux_source="views", aux_state_scale=0.1,
+    )  # fmt: skip
+    est_run = support.write_checkpoint(
+        tmp_path / "est", support.train_config(views, tokenizer=tok),
+        support.random_params(views), support.norm_stats(),
+    )  # fmt: skip
+    flags = "--task move_pen --setting left --trials 2 --envs 2 --max-steps 8"
+    flags += " --steps-per-chunk 4 --backend twin --video-envs 0"
+    for extra in (["--position-noise", "0.05"], ["--positions-from", str(est_run)]):
+        out = tmp_path / extra[0].strip("-")
+        argv = ["--checkpoint", str(priv_run), "--out", str(out), *flags.split(), *extra]
+        assert evaluate.main(argv) == 0
+        (r,) = json.loads((out / "results.json").read_text())
+        assert r["positions"]["queries"] == 2 * 2  # two envs, two queries each
+        error = r["positions"]["error_cm_median"]
+        assert np.isfinite(error) and error > 0
