@@ -34,23 +34,29 @@ def closed_loop(task: str, num_envs: int, setting: str | None, max_steps: int | 
     return ClosedLoop(env, image_size=image_size, pano_height=pano_height, pano_source=pano_source)
 
 
+def raw_observations(obs: dict, privileged: bool = True) -> list[dict]:
+    """An env batch's observation (``sim.rollout.PolicyFn``'s layout) → the n raw observations
+    a policy's ``infer_batch`` takes (the server's keys), with "privileged" where the batch
+    has it and ``privileged`` asks for it."""
+    has = privileged and "privileged" in obs
+    return [
+        {
+            "images": {c: v[i] for c, v in obs["images"].items()},
+            "pano": obs["pano"][i],
+            "state": obs["state"][i],
+            "prompt": obs["prompt"][i],
+            **({"privileged": obs["privileged"][i]} if has else {}),
+        }
+        for i in range(obs["state"].shape[0])
+    ]
+
+
 def policy_fn_for(policy) -> PolicyFn:
     """The rollout's policy_fn [n, H, 17] over a policy's batched raw-observation interface
     (``infer_batch``, as ``panovla_jax.policy.Policy`` has)."""
 
     def fn(obs: dict) -> np.ndarray:
-        n = obs["state"].shape[0]
-        raws = [
-            {
-                "images": {c: v[i] for c, v in obs["images"].items()},
-                "pano": obs["pano"][i],
-                "state": obs["state"][i],
-                "prompt": obs["prompt"][i],
-                **({"privileged": obs["privileged"][i]} if "privileged" in obs else {}),
-            }
-            for i in range(n)
-        ]
-        return policy.infer_batch(raws)["actions"]
+        return policy.infer_batch(raw_observations(obs))["actions"]
 
     return fn
 
@@ -81,16 +87,7 @@ class PositionSource:
             true = np.asarray(obs["privileged"], np.float32)
             given = true.copy()
             if self.estimator is not None:
-                n = true.shape[0]
-                raws = [
-                    {
-                        "images": {c: v[i] for c, v in obs["images"].items()},
-                        "pano": obs["pano"][i],
-                        "state": obs["state"][i],
-                        "prompt": obs["prompt"][i],
-                    }
-                    for i in range(n)
-                ]
+                raws = raw_observations(obs, privileged=False)  # what the views give, only
                 estimate = np.asarray(self.estimator.auxiliary_positions(raws), np.float32)
                 if estimate.shape != true.shape:
                     raise ValueError(

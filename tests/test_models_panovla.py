@@ -203,7 +203,9 @@ def test_the_auxiliary_loss_on_the_action_expert_trains_the_route_from_the_views
     np.testing.assert_allclose(losses[2] - losses[1], losses[1] - losses[0], rtol=1e-4)
 
 
-@pytest.mark.parametrize("method", ["pi05", "panovla"])
+# pi05's route (local views only) is a part of panovla's; it runs with the slow cases, for
+# make test's bound.
+@pytest.mark.parametrize("method", [pytest.param("pi05", marks=pytest.mark.slow), "panovla"])
 def test_the_views_estimate_enters_the_state_without_its_gradient(method):
     # The "views" head reads the image tokens before any layer; with aux_state_scale its
     # estimate is what the state routes read in the padding dims, in training and sampling.
