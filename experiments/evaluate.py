@@ -332,6 +332,8 @@ def run(args) -> list[dict]:
     """The sweep: every checkpoint × task × spatial setting."""
     plan = {task: _settings_for(task, args.setting) for task in args.task}  # check all first
     policies = [] if args.replay else list(_policies(args))
+    # one estimator for the whole sweep (--positions-from)
+    estimator = load_policy(args.positions_from) if args.positions_from and policies else None
     backend = resolve_backend(args.backend)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -347,9 +349,6 @@ def run(args) -> list[dict]:
             r["protocol"] = "replay"
             task_results.append(r)
         counts = trial_counts(task, settings, args)
-        estimator = None
-        if args.positions_from and policies:
-            estimator = load_policy(args.positions_from)
         layouts = None
         if args.layouts_from and policies:
             layouts = dataset_layouts(args.layouts_from, task, settings, max(counts.values()))

@@ -45,7 +45,7 @@ import jax
 import numpy as np
 
 from data_pipeline.loader import TOKENIZER_NAME
-from data_pipeline.manifest import NORM_STATS_NAME, DatasetError, read_manifest
+from data_pipeline.manifest import MANIFEST_NAME, NORM_STATS_NAME, DatasetError, read_manifest
 from data_pipeline.records import IMAGE_FORMATS, roundtrip_image
 from data_pipeline.transforms import (
     InputTransform,
@@ -134,7 +134,7 @@ def resolve_image_codec(cfg: TrainConfig, run_dir: Path) -> tuple[dict | None, s
         return {"image_format": fmt, "jpeg_quality": quality}, str(path)
     codec = dataset_image_codec(cfg)
     if codec is not None:
-        return codec, str(Path(cfg.data.dataset) / "manifest.json")
+        return codec, str(Path(cfg.data.dataset) / MANIFEST_NAME)
     return None, "none (the images as they come)"
 
 

@@ -380,16 +380,15 @@ class PanoVLA(nn.Module):
                 state = state.at[:, dims].set(written.astype(state.dtype))
         return self.embed_prefix(obs, views, state), pano, state, estimate
 
-    def embed_prefix(self, obs: Observation, views=None, state=None):
-        """→ tokens [b, t, d_vlm], input_mask [b, t], ar_mask [t]. views: embed_views' pair
-        (computed here if None); state [b, A] for the state token (obs.state if None)."""
-        img_tokens, img_mask = self.embed_views(obs) if views is None else views
+    def embed_prefix(self, obs: Observation, views, state: jax.Array):
+        """→ tokens [b, t, d_vlm], input_mask [b, t], ar_mask [t]. views: embed_views' pair;
+        state [b, A] for the state token (embed_context's)."""
+        img_tokens, img_mask = views
         b = img_tokens.shape[0]
         txt_tokens = self.PaliGemma.llm.embed(obs.tokenized_prompt)
         parts = [img_tokens.astype(txt_tokens.dtype), txt_tokens]
         masks = [img_mask, obs.tokenized_prompt_mask]
         if self.config.state_token:
-            state = obs.state if state is None else state
             parts.append(self.state_proj(state)[:, None, :].astype(txt_tokens.dtype))
             masks.append(jnp.ones((b, 1), bool))
         tokens = jnp.concatenate(parts, axis=1)
