@@ -18,7 +18,9 @@ Raw observations are random frames at the model's image sizes (``--raw-image-siz
 ``--raw-pano-height`` send other sizes, which the server resizes). With ``--config`` the model
 gets fresh random weights and identity norm stats, and, without ``--tokenizer``, a small
 SentencePiece model trained on the spot (every prompt is padded to the model's length, so the
-tokenizer does not change the work). Prints a table; ``--out`` writes the figures as JSON.
+tokenizer does not change the work); ``--image-codec jpeg:95`` gives that policy a trained
+run's image round trip (each raw image stored and read back as its dataset did), which a
+checkpoint's policy has from its run. Prints a table; ``--out`` writes the figures as JSON.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from data_pipeline.records import IMAGE_FORMATS
 from experiments import configs, policies
 from panovla_jax import embodiment
 from panovla_jax.policy import Policy
@@ -111,6 +114,8 @@ def run(policy: Policy, *, requests: int, warmup: int, image_hw, pano_h: int,
         "raw_image_size": list(image_hw),
         "raw_pano_size": [pano_h, 2 * pano_h],
         "request_bytes": len(protocol.packb(obs)),
+        # The raw images' round trip through the training set's codec, if the policy has one.
+        "image_codec": policy.metadata.get("image_codec"),
         "compile_s": compile_s,
         "sample_actions_ms": stats(sample_ms),
         "policy_infer_ms": stats(infer_ms),
@@ -147,6 +152,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--num-steps", type=int, default=10, help="flow integration steps")
     p.add_argument("--raw-image-size", type=int, nargs=2, default=None, metavar=("H", "W"))
     p.add_argument("--raw-pano-height", type=int, default=None)
+    p.add_argument("--image-codec", default=None, metavar="FORMAT[:QUALITY]",
+                   help="with --config: store raw images as FORMAT (jpeg, png) before the "
+                   "transforms, as a trained run does (e.g. jpeg:95)")  # fmt: skip
     p.add_argument("--out", default=None, help="write the report as JSON here")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -154,7 +162,24 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--requests must be >= 2 and --warmup >= 0")
     if args.overrides and not args.config:
         p.error("overrides apply to --config only")
+    if args.image_codec is not None:
+        if not args.config:
+            p.error("--image-codec applies to --config only (a checkpoint has its run's codec)")
+        args.image_codec = parse_image_codec(p, args.image_codec)
     return args
+
+
+def parse_image_codec(p: argparse.ArgumentParser, text: str) -> dict:
+    """"jpeg:95" / "png" → {"image_format", "jpeg_quality"}; a bad value is a usage error."""
+    fmt, _, quality = text.partition(":")
+    try:
+        q = int(quality) if quality else 95
+    except ValueError:
+        q = -1
+    if fmt not in IMAGE_FORMATS or not 1 <= q <= 100:
+        p.error(f"--image-codec must be FORMAT[:QUALITY] with FORMAT one of "
+                f"{', '.join(IMAGE_FORMATS)} and QUALITY 1-100, got {text!r}")  # fmt: skip
+    return {"image_format": fmt, "jpeg_quality": q}
 
 
 def main(argv=None) -> int:
@@ -170,7 +195,8 @@ def main(argv=None) -> int:
             )
         else:
             policy = policies.fresh_policy(
-                args.config, args.overrides, args.tokenizer, args.num_steps
+                args.config, args.overrides, args.tokenizer, args.num_steps,
+                image_codec=args.image_codec,
             )
     except (configs.ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -350,7 +350,7 @@ def make_transforms_factory(
         tok, tok_source = resolve_tokenizer(cfg, tokenizer, run_dir)
         codec, codec_source = resolve_image_codec(cfg, run_dir)
         if images_as_stored:
-            codec, codec_source = None, "none (the images come read back from a dataset)"
+            codec, codec_source = None, "none (images_as_stored: they come as the training set stored them)"
         sources.update(
             norm_stats=stats_source, tokenizer=tok_source, name=cfg.name, image_codec=codec,
             image_codec_source=codec_source,
@@ -407,21 +407,26 @@ def load_policy(
 
 
 def fresh_policy(config_name: str, overrides=(), tokenizer: str | None = None,
-                 num_steps: int = 10, noise_scale: float = 1.0) -> Policy:  # fmt: skip
+                 num_steps: int = 10, noise_scale: float = 1.0,
+                 image_codec: dict | None = None) -> Policy:  # fmt: skip
     """A policy of a named config with fresh random weights, for benchmarks that need no
     checkpoint.
 
     The weights are the model's initialisers under the config's seed, the norm stats are the
     identity, and without a tokenizer file a small SentencePiece model is trained on the spot:
     every prompt is padded to the model's token length, so the tokenizer changes none of the
-    work timed. Raises configs.ConfigError for an unknown config or override.
+    work timed. ``image_codec`` ({"image_format", "jpeg_quality"}) makes the input transform
+    store each raw image as such a dataset would (what a trained run's policy does), None
+    passes images as they come. Raises configs.ConfigError for an unknown config or override.
     """
     cfg = configs.load_config(config_name, list(overrides))
     model = PanoVLAModel(cfg.model)
     params = jax.jit(model.init)(jax.random.key(cfg.seed))
     if tokenizer is None:
         tokenizer = str(tiny_tokenizer(tempfile.mkdtemp()))
-    input_t, output_t = build_transforms(identity_norm_stats(), cfg.model, tokenizer)
+    input_t, output_t = build_transforms(
+        identity_norm_stats(), cfg.model, tokenizer, image_codec=image_codec
+    )
     return Policy(model, params, input_transform=input_t, output_transform=output_t,
                   num_steps=num_steps, noise_scale=noise_scale,
-                  metadata={"config": cfg.name})  # fmt: skip
+                  metadata={"config": cfg.name, "image_codec": image_codec})  # fmt: skip

@@ -10,6 +10,11 @@ panorama sizes, padded action dim and prompt tokenizer; no augmentation), sample
 the KV cache, and returns absolute 17-D actions (``OutputTransform``). The sampler is compiled
 and run once before the port opens; then the address is printed.
 
+Each raw image is stored and read back as the run's training set stored its frames (JPEG q95
+for collected data: ``assets/image_codec.json``), so that the model sees the artifacts it was
+trained on; ``--images-as-stored`` skips that for clients whose frames are such already (a
+replay of recorded frames) and says so in the metadata (``image_codec`` null).
+
 ``--max-message-mb`` caps one observation message (default 128 MiB, far above a frame of four
 224-pixel views and a panorama); a bigger message closes that client's connection unread, and
 the cap is in the metadata (``max_message_bytes``). Prompts over the model's token length are
@@ -50,6 +55,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=128.0,
         help="largest observation message accepted, MiB (a bigger one closes that connection)",
     )
+    p.add_argument(
+        "--images-as-stored",
+        action="store_true",
+        help="pass images as they come, without the training set's codec round trip",
+    )
     p.add_argument("--verbose", action="store_true", help="log connections")
     args = p.parse_args(argv)
     if not 0 <= args.port < 65536:
@@ -77,6 +87,7 @@ def main(argv=None) -> int:
                 norm_stats=args.norm_stats,
                 num_steps=args.num_steps,
                 seed=args.seed,
+                images_as_stored=args.images_as_stored,
             )
         except (policies.PolicyError, FileNotFoundError, ValueError) as e:
             bar.close()

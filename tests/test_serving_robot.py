@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from data_pipeline.transforms import InputTransform, load_prompt_tokenizer
+from data_pipeline.records import roundtrip_image
 from experiments import bench_serving, policies, run_robot, serve
 from panovla_jax import embodiment
 from panovla_jax.serving.client import PolicyClient
@@ -181,3 +182,46 @@ def test_bench_serving_reports_latencies(run_dir, local_policy, tmp_path):
     for stat in ("min", "p50", "p99"):
         assert report["loopback_ms"][stat] >= report["server_infer_ms"][stat]
     assert report["num_steps"] == local_policy.num_steps and report["request_bytes"] > 0
+
+
+def test_bench_serving_image_codec_option(capsys):
+    args = bench_serving.parse_args(["--config", "debug", "--image-codec", "jpeg:90"])
+    assert args.image_codec == {"image_format": "jpeg", "jpeg_quality": 90}
+    assert bench_serving.parse_args(["--config", "debug", "--image-codec", "png"]).image_codec[
+        "image_format"
+    ] == "png"
+    for bad in (["--config", "debug", "--image-codec", "jpeg:0"],
+                ["--config", "debug", "--image-codec", "webp"],
+                ["--checkpoint", "runs/x", "--image-codec", "jpeg:95"]):  # fmt: skip
+        with pytest.raises(SystemExit) as e:
+            bench_serving.parse_args(bad)
+        assert e.value.code == 2
+    assert "--image-codec" in capsys.readouterr().err
+    # The fresh policy stores images as asked: a noise frame comes back changed by the codec.
+    codec = {"image_format": "jpeg", "jpeg_quality": 50}
+    policy = policies.fresh_policy("debug", image_codec=codec)
+    assert policy.metadata["image_codec"] == codec
+    obs = bench_serving.raw_observation(
+        np.random.default_rng(0), policy.config.image_size, policy.config.pano_size[0]
+    )
+    batch, _ = policy.prepare_batch([obs])
+    raw = obs["images"]["front"]
+    stored = roundtrip_image(raw, "jpeg", 50)
+    assert not np.array_equal(stored, raw)  # noise does not survive JPEG at q50 unchanged
+    # The model's [-1, 1] pixels are the stored image's, at the raw size the model takes.
+    np.testing.assert_allclose(
+        np.asarray(batch.images["front"][0]), stored / 127.5 - 1.0, atol=1e-5
+    )
+
+
+def test_serve_images_as_stored_reaches_the_policy(monkeypatch, capsys):
+    seen = {}
+
+    def refuse(checkpoint, **kwargs):
+        seen.update(kwargs)
+        raise policies.PolicyError("stop here")
+
+    monkeypatch.setattr(policies, "load_policy", refuse)
+    assert serve.main(["--checkpoint", "runs/none", "--images-as-stored"]) == 1
+    assert seen["images_as_stored"] is True and "stop here" in capsys.readouterr().err
+    assert serve.main(["--checkpoint", "runs/none"]) == 1 and seen["images_as_stored"] is False
