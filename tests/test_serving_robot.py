@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data_pipeline.transforms import InputTransform, load_prompt_tokenizer
 from data_pipeline.records import roundtrip_image
+from data_pipeline.transforms import InputTransform, load_prompt_tokenizer
 from experiments import bench_serving, policies, run_robot, serve
 from panovla_jax import embodiment
 from panovla_jax.serving.client import PolicyClient
