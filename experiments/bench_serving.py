@@ -170,7 +170,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def parse_image_codec(p: argparse.ArgumentParser, text: str) -> dict:
-    """"jpeg:95" / "png" → {"image_format", "jpeg_quality"}; a bad value is a usage error."""
+    """FORMAT[:QUALITY] ("jpeg:95", "png") → {"image_format", "jpeg_quality"}, or a usage error."""
     fmt, _, quality = text.partition(":")
     try:
         q = int(quality) if quality else 95
@@ -195,7 +195,10 @@ def main(argv=None) -> int:
             )
         else:
             policy = policies.fresh_policy(
-                args.config, args.overrides, args.tokenizer, args.num_steps,
+                args.config,
+                args.overrides,
+                args.tokenizer,
+                args.num_steps,
                 image_codec=args.image_codec,
             )
     except (configs.ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:

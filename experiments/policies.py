@@ -350,7 +350,7 @@ def make_transforms_factory(
         tok, tok_source = resolve_tokenizer(cfg, tokenizer, run_dir)
         codec, codec_source = resolve_image_codec(cfg, run_dir)
         if images_as_stored:
-            codec, codec_source = None, "none (images_as_stored: already as the dataset stored them)"
+            codec, codec_source = None, "none (images_as_stored: as the dataset stored them)"
         sources.update(
             norm_stats=stats_source, tokenizer=tok_source, name=cfg.name, image_codec=codec,
             image_codec_source=codec_source,

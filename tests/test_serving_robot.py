@@ -187,9 +187,8 @@ def test_bench_serving_reports_latencies(run_dir, local_policy, tmp_path):
 def test_bench_serving_image_codec_option(capsys):
     args = bench_serving.parse_args(["--config", "debug", "--image-codec", "jpeg:90"])
     assert args.image_codec == {"image_format": "jpeg", "jpeg_quality": 90}
-    assert bench_serving.parse_args(["--config", "debug", "--image-codec", "png"]).image_codec[
-        "image_format"
-    ] == "png"
+    png = bench_serving.parse_args(["--config", "debug", "--image-codec", "png"]).image_codec
+    assert png["image_format"] == "png"
     for bad in (["--config", "debug", "--image-codec", "jpeg:0"],
                 ["--config", "debug", "--image-codec", "webp"],
                 ["--checkpoint", "runs/x", "--image-codec", "jpeg:95"]):  # fmt: skip
