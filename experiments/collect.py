@@ -16,6 +16,15 @@ Every finished episode is committed to its dataset at once (shard and manifest, 
 a killed run keeps all the episodes it finished, in both datasets; rerunning into the same
 directory is refused with a message unless ``--append``, which adds to what is there (the
 unfinished episode's shard files, if any, are ignored).
+
+``--shift-target M`` records frames that break the tie between the robot's pose and the
+target's position on an expert's path (which a views estimator otherwise learns in place of
+the target: experiments/RESULTS.md): each frame before the grasp shows the target moved by
+U(±M) in world x and y, and its privileged state says where it was shown. The physics is
+restored after each such frame (the robot's states equal the unshifted episode's bit for bit;
+the free bodies' own settling can differ by under a millimetre), and the actions and stage
+annotations are the real episode's, so these frames are for the
+estimator, not for imitation, and a replay from the reset key does not reproduce them.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ import sys
 import time
 
 import jax
+import mujoco
 import numpy as np
 from tqdm import tqdm
 
@@ -48,6 +58,11 @@ from sim.experts import (
 )
 from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
+
+# --shift-target: per task, the free body an estimator must locate and the stage (its grasp)
+# from which it is shown where it really is.
+SHIFT_TARGETS = {"move_pen": ("pen", "grasp_pen")}
+MAX_SHIFT = 0.2  # m: a shifted pen stays on its table
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -93,6 +108,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="goal: record the commands toward the real goal during the detour (DART's split; "
         "executed ones in the extra); executed: record the detour as driven",
     )  # fmt: skip
+    p.add_argument(
+        "--shift-target", type=float, default=0.0, metavar="M",
+        help="render each frame before the grasp with the target moved by up to M metres in x "
+        "and y (uniform; physics and actions untouched) and record that position in "
+        f"{PRIVILEGED_EXTRA!r}: frames in which the robot's pose does not say where the target "
+        f"is, for a position estimator (tasks: {', '.join(SHIFT_TARGETS)}; max {MAX_SHIFT})",
+    )  # fmt: skip
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100")
@@ -115,6 +137,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--standoff must be in [0, {MAX_STANDOFF}] m, got {args.standoff}")
     if not 0.0 <= args.detour <= MAX_DETOUR:
         p.error(f"--detour must be in [0, {MAX_DETOUR}] m, got {args.detour}")
+    if not 0.0 <= args.shift_target <= MAX_SHIFT:
+        p.error(f"--shift-target must be in [0, {MAX_SHIFT}] m, got {args.shift_target}")
+    if args.shift_target > 0 and args.task not in SHIFT_TARGETS:
+        p.error(f"--shift-target applies to {', '.join(SHIFT_TARGETS)}, not {args.task!r}")
     return args
 
 
@@ -125,25 +151,51 @@ class Collector:
         self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
         pano_source: str = "direct", keep_fisheye: bool = False,
         noise: ActionNoise | None = None, standoff: float = 0.0, detour: float = 0.0,
-        detour_labels: str = "goal",
+        detour_labels: str = "goal", shift_target: float = 0.0,
     ):  # fmt: skip
         self.task = get_task(task_name)
         self.noise = noise
+        self.shift_target = shift_target
         self.env = MujocoEnv(task_name, max_steps=max_steps)
         self.expert = make_expert(self.env, ArmIK(), standoff, detour, detour_labels)
         self.cameras = Cameras(
             self.env.model, self.env.sim.geom_class, image_size, pano_height,
             pano_source=pano_source, keep_fisheye=keep_fisheye,
         )  # fmt: skip
+        if shift_target > 0:
+            body, stage = SHIFT_TARGETS[task_name]
+            model = self.env.model
+            joint = model.body(body).jntadr[0]
+            if joint < 0 or model.jnt_type[joint] != mujoco.mjtJoint.mjJNT_FREE:
+                raise ValueError(f"{task_name}: body {body!r} has no free joint to shift")
+            self._shift_qpos = int(model.jnt_qposadr[joint])  # its x; y follows
+            self._shift_until = list(self.task.stages).index(stage)
+
+    def _frame(self, env: MujocoEnv, rng: np.random.Generator | None):
+        """A frame's render poses and privileged state; with shift_target, both as if the
+        target lay elsewhere (before its grasp), the physics restored exactly after."""
+        if rng is None or env.stages[self._shift_until]:
+            return frame_poses(env.data), env.privileged_state()
+        qpos = env.data.qpos.copy()
+        env.data.qpos[self._shift_qpos : self._shift_qpos + 2] += rng.uniform(
+            -self.shift_target, self.shift_target, 2
+        )
+        mujoco.mj_kinematics(env.model, env.data)
+        out = frame_poses(env.data), env.privileged_state()
+        env.data.qpos[:] = qpos
+        mujoco.mj_forward(env.model, env.data)
+        return out
 
     def attempt(self, key, setting: str) -> dict:
         """One expert rollout (``run_episode``'s record, with the poses of every frame); the
         action noise and the expert's standoff offsets, if any, are drawn from generators seeded
-        by the reset key (two streams: a standoff leaves the noise of a key as it was)."""
+        by the reset key (three streams: a standoff or target shift leaves the noise of a key as
+        it was)."""
         seed = [int(v) for v in np.asarray(jax.random.key_data(key), np.uint32).ravel()]
+        shift_rng = np.random.default_rng([*seed, 2]) if self.shift_target > 0 else None
         return run_episode(
             self.env, self.expert, key, setting=setting, record=True,
-            frame_hook=lambda env: (frame_poses(env.data), env.privileged_state()),
+            frame_hook=lambda env: self._frame(env, shift_rng),
             noise=self.noise, noise_rng=np.random.default_rng(seed),
             expert_rng=np.random.default_rng([*seed, 1]),
         )  # fmt: skip
@@ -205,6 +257,7 @@ def main(argv=None) -> int:
         standoff=args.standoff,
         detour=args.detour,
         detour_labels=args.detour_labels,
+        shift_target=args.shift_target,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

@@ -105,3 +105,39 @@ def test_collect_can_keep_the_raw_dual_fisheye_pair(tmp_path):
     assert ep.extras["pano_fisheye"].dtype == np.uint8 and ep.extras["pano_fisheye"].any()
     with pytest.raises(SystemExit):
         collect.main([*argv[:-1], "--keep-fisheye", "--pano-source", "direct"])
+
+
+def test_shift_target_moves_only_the_shown_pen_before_its_grasp():
+    import jax
+
+    from experiments import collect
+
+    key = jax.random.key(3)
+    plain = collect.Collector("move_pen", image_size=8, pano_height=8)
+    shifted = collect.Collector("move_pen", image_size=8, pano_height=8, shift_target=0.1)
+    a, b = plain.attempt(key, "front"), shifted.attempt(key, "front")
+    # The episode itself is the real one: same states, actions and stages.
+    assert a["success"] and b["success"]
+    np.testing.assert_array_equal(a["states"], b["states"])
+    np.testing.assert_array_equal(a["actions"], b["actions"])
+    np.testing.assert_array_equal(a["stage_frames"], b["stage_frames"])
+    grasp = int(a["stage_frames"][list(plain.task.stages).index("grasp_pen")])
+    pen_a = np.stack([p[:3] for _, p in a["frames"]])  # the pen's position, base frame
+    pen_b = np.stack([p[:3] for _, p in b["frames"]])
+    moved = np.linalg.norm(pen_b[:, :2] - pen_a[:, :2], axis=1)
+    assert (moved[:grasp] > 0).all() and moved[:grasp].max() <= 0.1 * np.sqrt(2) + 1e-5
+    # The free bodies' own settling differs by under a millimetre after a shown frame's
+    # restore (the robot's states are equal bit for bit, above).
+    np.testing.assert_allclose(pen_b[grasp:], pen_a[grasp:], atol=1e-3)
+    np.testing.assert_allclose(pen_b[:, 2], pen_a[:, 2], atol=1e-3)  # heights stay the table's
+    np.testing.assert_allclose(  # the holder is where it is
+        np.stack([p[3:] for _, p in b["frames"]]),
+        np.stack([p[3:] for _, p in a["frames"]]),
+        atol=1e-3,
+    )
+    pen_geom = plain.env.model.body("pen").geomadr[0]
+    shown_a, shown_b = a["frames"][0][0].geom_xpos[pen_geom], b["frames"][0][0].geom_xpos[pen_geom]
+    assert np.linalg.norm(shown_b[:2] - shown_a[:2]) > 0  # the renderer is shown it elsewhere
+    with pytest.raises(SystemExit):
+        collect.parse_args(["--task", "move_block", "--episodes", "1", "--out", "x",
+                            "--shift-target", "0.1"])  # fmt: skip
