@@ -92,6 +92,8 @@ def test_evaluate_config_errors_are_messages(tmp_path, capsys):
     assert "no_such_config" in capsys.readouterr().err
 
 
+# With the slow tests (2026-12-24: make test took 652-666 s on the VM, over its 10-minute bound).
+@pytest.mark.slow
 def test_the_paper_protocol_in_the_twin_spreads_15_trials_over_the_settings(tiny_run, tmp_path):
     out = tmp_path / "eval"
     flags = "--task move_pen --envs 5 --max-steps 8 --steps-per-chunk 4 --video-envs 1"

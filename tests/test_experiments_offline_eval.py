@@ -81,6 +81,8 @@ def test_offline_eval_on_held_out_episodes_writes_per_setting_tables(tmp_path, c
     assert "nope" in capsys.readouterr().err
 
 
+# With the slow tests (2026-12-24: make test took 652-666 s on the VM, over its 10-minute bound).
+@pytest.mark.slow
 def test_the_panorama_swap_moves_only_a_policy_that_reads_the_panorama(tmp_path):
     import dataclasses
 

@@ -33,6 +33,8 @@ def dataset(tmp_path_factory):
     return root
 
 
+# A learning run (20 s here): with the slow tests, for make test's 10-minute bound (2026-12-24).
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_pretraining_learns_and_the_encoder_loads_into_panovla(dataset, tmp_path):
     out = tmp_path / "enc"

@@ -53,6 +53,8 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys):
     assert err.count("\n") == 1 and "--grid '4'" in err
 
 
+# Pretrains, saves and probes an encoder (20 s here): with the slow tests, for make test's bound.
+@pytest.mark.slow
 def test_a_frozen_pretrained_encoder_is_probed_as_saved(tmp_path):
     """--pretrained: the saved encoder (here random, with an old 4-class head) stays as saved;
     the adapter and head learn on its features."""

@@ -38,8 +38,11 @@ def test_every_method_computes_a_loss_and_samples(method_model):
     assert ("pano_encoder" in params) == (cfg.method == "panovla")
 
 
+# With the slow tests (2026-12-24: make test took 652-666 s on the VM, over its 10-minute bound).
 @pytest.mark.parametrize(
-    "state_input", [{}, {"state_token": True, "state_to_actions": True}], ids=["prompt", "tokens"]
+    "state_input",
+    [{}, pytest.param({"state_token": True, "state_to_actions": True}, marks=pytest.mark.slow)],
+    ids=["prompt", "tokens"],
 )
 def test_kv_cached_sampling_equals_full_recompute(state_input):
     cfg = dataclasses.replace(TINY, **state_input)
@@ -134,6 +137,8 @@ def test_the_base_loss_weight_scales_only_the_base_dims_terms(flow_reference):
         dataclasses.replace(cfg, base_loss_weight=0.0)
 
 
+# With the slow tests (2026-12-24: make test took 652-666 s on the VM, over its 10-minute bound).
+@pytest.mark.slow
 def test_the_auxiliary_panorama_loss_adds_its_weighted_error_and_needs_its_target():
     aux = dataclasses.replace(TINY, pano_aux_dim=6, pano_aux_weight=0.5)
     model = PanoVLAModel(aux)

@@ -20,9 +20,10 @@ def arm_and_sim():
     channel = f"piper-{uuid.uuid4().hex[:8]}"  # the SDK keeps one instance per channel name
     sim = SimPiper(channel)
     # The simulated arm's 200 Hz feedback thread shares 2 loaded cores with the test: a wider
-    # staleness bound than the real arm needs (0.1 s) keeps scheduling gaps from reading as loss.
+    # staleness bound than the real arm needs (0.1 s) keeps scheduling gaps from reading as loss
+    # (a 1.27 s gap was seen under make test on 2026-12-24 with 0.5 s).
     arm = PiperArm(
-        "left", PiperConfig(CanConfig(channel, interface="virtual"), feedback_timeout=0.5)
+        "left", PiperConfig(CanConfig(channel, interface="virtual"), feedback_timeout=2.0)
     )
     arm.connect()
     yield arm, sim

@@ -73,6 +73,8 @@ def _argv(public, out, **overrides):
     return [x for kv in args.items() for x in kv]
 
 
+# With the slow tests (2026-12-24: make test took 652-666 s on the VM, over its 10-minute bound).
+@pytest.mark.slow
 def test_import_gives_a_servable_checkpoint_of_the_public_weights(public, tmp_path, capsys):
     out = tmp_path / "run"
     spec = f"{DIM_MAP[0]}-{DIM_MAP[-1]}"
