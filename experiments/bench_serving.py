@@ -176,7 +176,7 @@ def parse_image_codec(p: argparse.ArgumentParser, text: str) -> dict:
         q = int(quality) if quality else 95
     except ValueError:
         q = -1
-    if fmt not in IMAGE_FORMATS or not 1 <= q <= 100:
+    if not policies.known_image_codec(fmt, q):
         p.error(f"--image-codec must be FORMAT[:QUALITY] with FORMAT one of "
                 f"{', '.join(IMAGE_FORMATS)} and QUALITY 1-100, got {text!r}")  # fmt: skip
     return {"image_format": fmt, "jpeg_quality": q}

@@ -111,7 +111,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--shift-target", type=float, default=0.0, metavar="M",
         help="render each frame before the grasp with the target moved by up to M metres in x "
-        "and y (uniform; physics and actions untouched) and record that position in "
+        "and y (uniform; the robot's motion and the actions untouched) and record that position in "
         f"{PRIVILEGED_EXTRA!r}: frames in which the robot's pose does not say where the target "
         f"is, for a position estimator (tasks: {', '.join(SHIFT_TARGETS)}; max {MAX_SHIFT})",
     )  # fmt: skip
@@ -173,7 +173,7 @@ class Collector:
 
     def _frame(self, env: MujocoEnv, rng: np.random.Generator | None):
         """A frame's render poses and privileged state; with shift_target, both as if the
-        target lay elsewhere (before its grasp), the physics restored exactly after."""
+        target lay elsewhere (before its grasp), the physics state restored after."""
         if rng is None or env.stages[self._shift_until]:
             return frame_poses(env.data), env.privileged_state()
         qpos = env.data.qpos.copy()

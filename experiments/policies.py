@@ -120,6 +120,11 @@ def dataset_image_codec(cfg: TrainConfig) -> dict | None:
     return {k: manifest[k] for k in ("image_format", "jpeg_quality")}
 
 
+def known_image_codec(fmt, quality: int) -> bool:
+    """Whether (image_format, jpeg_quality) is a codec the dataset writer stores frames in."""
+    return fmt in IMAGE_FORMATS and 1 <= quality <= 100
+
+
 def resolve_image_codec(cfg: TrainConfig, run_dir: Path) -> tuple[dict | None, str]:
     """(the training images' codec or None, where it came from); see the module docstring."""
     path = run_dir / ASSETS / IMAGE_CODEC_NAME
@@ -129,7 +134,7 @@ def resolve_image_codec(cfg: TrainConfig, run_dir: Path) -> tuple[dict | None, s
             fmt, quality = codec["image_format"], int(codec["jpeg_quality"])
         except (ValueError, KeyError, TypeError) as e:
             raise PolicyError(f"{path}: not an image codec ({e})") from None
-        if fmt not in IMAGE_FORMATS or not 1 <= quality <= 100:
+        if not known_image_codec(fmt, quality):
             raise PolicyError(f"{path}: image_format {fmt!r}, jpeg_quality {quality} unknown")
         return {"image_format": fmt, "jpeg_quality": quality}, str(path)
     codec = dataset_image_codec(cfg)
