@@ -316,6 +316,11 @@ class InputTransform:
     # Local cameras (embodiment.LOCAL_CAMERAS names) the model never sees: filled and masked
     # as a camera that was not recorded, whatever the frame holds.
     hidden_cameras: tuple[str, ...] = ()
+    # True: images and pano leave as float32 in [-1, 1] (the model's range; the loader's
+    # batches). False: as uint8 [0, 255], for a consumer that maps them on the device
+    # (Observation.in_model_range: the policy), sparing the host the float work and the copy
+    # three quarters of its bytes.
+    model_range: bool = True
 
     def __post_init__(self):
         if not (np.isfinite(self.privileged_scale) and self.privileged_scale > 0):
@@ -356,7 +361,7 @@ class InputTransform:
         for cam in embodiment.LOCAL_CAMERAS:
             img = None if cam in self.hidden_cameras else raw["images"].get(cam)
             if img is None:
-                images[cam] = np.full(self.image_size + (3,), -1.0, np.float32)
+                images[cam] = self._blank(self.image_size)
                 masks[cam] = np.bool_(False)
                 continue
             img = resize_with_pad(img, *self.image_size)
@@ -364,7 +369,7 @@ class InputTransform:
                 if cam not in embodiment.WRIST_CAMERAS:
                     img = crop_rotate(img, rng, self.augment)
                 img = color_jitter(img, rng, self.augment)
-            images[cam] = to_model_range(img)
+            images[cam] = self._pixels(img)
             masks[cam] = np.bool_(True)
         pano_mask = bool(raw.get("pano_mask", True))
         if pano_mask:
@@ -372,9 +377,9 @@ class InputTransform:
             if self.augment is not None:
                 # The ERP's columns are directions in the robot frame: no crop, rotation or roll.
                 pano = color_jitter(pano, rng, self.augment)
-            pano = to_model_range(pano)
+            pano = self._pixels(pano)
         else:  # no panorama recorded: masked out, as a missing camera is
-            pano = np.full(self.pano_size + (3,), -1.0, np.float32)
+            pano = self._blank(self.pano_size)
 
         state_in = state_norm
         if raw.get("privileged") is not None:
@@ -406,6 +411,16 @@ class InputTransform:
         if raw.get("pano_target") is not None:  # ModelConfig.pano_aux_dim's target, metres
             out["pano_target"] = np.asarray(raw["pano_target"], np.float32).reshape(-1)
         return out
+
+    def _pixels(self, img: np.ndarray) -> np.ndarray:
+        """uint8 [h, w, 3] → the sample's pixels: in the model's range, or as they are."""
+        return to_model_range(img) if self.model_range else img
+
+    def _blank(self, size: tuple[int, int]) -> np.ndarray:
+        """A masked-out image [*size, 3]: the range's lowest value (black)."""
+        if self.model_range:
+            return np.full(size + (3,), -1.0, np.float32)
+        return np.zeros(size + (3,), np.uint8)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -318,6 +318,8 @@ def build_transforms(
         hidden_state=tuple(hidden_state),
         privileged_scale=privileged_scale,
         hidden_cameras=tuple(hidden_cameras),
+        # The policy's sampler maps pixels on the device (Observation.in_model_range).
+        model_range=False,
     )
     return ServingInputTransform(transform, privileged, image_codec), OutputTransform(norm_stats)
 

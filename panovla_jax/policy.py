@@ -26,6 +26,8 @@ The transforms are injected because ``panovla_jax`` never imports ``data_pipelin
   input_transform(raw) -> one model sample without batch axis, the :class:`Observation` fields:
       images {cam: f32 [v, w, 3]}, image_masks {cam: bool []}, pano f32 [P', 2P', 3],
       pano_mask bool [], state f32 [A], tokenized_prompt int32 [L], tokenized_prompt_mask bool [L]
+      (images and pano may be uint8 [0, 255] instead of f32 [-1, 1]: the sampler maps them on
+      the device, which spares the host the float work and three quarters of the copy)
   output_transform(actions f32 [b, H, A], state f32 [b, 17] raw) -> f32 [b, H, 17] absolute
 
 Sampling noise comes from one fixed key (``seed``), so a request's chunk is a function of its
@@ -251,7 +253,7 @@ def _sampler(model: PanoVLAModel, num_steps: int, noise_scale: float):
     """The jitted sampler of a model; shared by every policy of an equal model (one compile)."""
     return jax.jit(
         lambda params, rng, obs: model.sample_actions(
-            params, rng, obs, num_steps=num_steps, noise_scale=noise_scale
+            params, rng, obs.in_model_range(), num_steps=num_steps, noise_scale=noise_scale
         )
     )
 
@@ -261,6 +263,11 @@ def _expected_sample(config: ModelConfig) -> dict:
     fake = jax.eval_shape(lambda: config.fake_observation(1))
     fields = {f.name: getattr(fake, f.name) for f in dataclasses.fields(Observation)}
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), fields)
+
+
+def _is_pixels(key: str) -> bool:
+    """Whether a flattened sample key holds pixels: a local view or the panorama."""
+    return key.startswith("images/") or key == "pano"
 
 
 def _check_sample(sample, expected: dict) -> dict:
@@ -278,6 +285,16 @@ def _check_sample(sample, expected: dict) -> dict:
     out = {}
     for key, spec in flat_expected.items():
         x = np.asarray(flat[key])
+        if x.dtype == np.uint8 and _is_pixels(key):
+            # Pixels as stored [0, 255]: the sampler maps them on the device
+            # (Observation.in_model_range), so they travel as a quarter of the bytes.
+            if x.shape != spec.shape:
+                raise PolicyError(
+                    f"input_transform produced {key} as {x.dtype} {x.shape}; the model takes "
+                    f"{spec.shape} (do the transforms match the checkpoint's config?)"
+                )
+            out[key] = x
+            continue
         if x.shape != spec.shape or not np.can_cast(x.dtype, spec.dtype, "same_kind"):
             raise PolicyError(
                 f"input_transform produced {key} as {x.dtype} {x.shape}; the model takes "
@@ -418,7 +435,11 @@ class Policy:
         if not self.config.pano_aux_dim:
             raise ValueError("this policy's model has no auxiliary head (pano_aux_dim is 0)")
         if self._aux is None:
-            self._aux = jax.jit(self.model.auxiliary_prediction)
+            self._aux = jax.jit(
+                lambda params, rng, obs: self.model.auxiliary_prediction(
+                    params, rng, obs.in_model_range()
+                )
+            )
         batch, _ = self.prepare_batch(observations)
         # Its own key, derived: the sampler's noise stays what it would have been.
         rng = jax.random.fold_in(self._rng, 1)

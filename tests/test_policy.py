@@ -14,7 +14,7 @@ import pytest
 
 from data_pipeline.records import roundtrip_image
 from experiments import policies
-from experiments.policies import build_transforms
+from experiments.policies import ServingInputTransform, build_transforms
 from panovla_jax import embodiment
 from panovla_jax.models.panovla import PanoVLAModel
 from panovla_jax.policy import ObservationError, Policy, PolicyError, load_policy
@@ -173,6 +173,27 @@ def test_non_finite_model_output_is_never_returned(transforms):
     }
     with pytest.raises(PolicyError, match="non-finite"):
         _policy(transforms, params=broken).infer(support.raw_observation(0))
+
+
+def test_pixels_mapped_on_the_device_answer_as_pixels_mapped_on_the_host(policy, transforms):
+    """The policy sends uint8 pixels to the device and maps them there; the loader's float
+    pixels (mapped on the host) give the same chunk and the same position reading."""
+    input_t, output_t = transforms
+    assert input_t.transform.model_range is False
+    host_t = ServingInputTransform(dataclasses.replace(input_t.transform, model_range=True))
+    on_host = _policy((host_t, output_t))
+    obs = support.raw_observation(4)
+    batch, _ = policy.prepare_batch([obs])
+    host_batch, _ = on_host.prepare_batch([obs])
+    assert batch.pano.dtype == np.uint8 and host_batch.pano.dtype == np.float32
+    assert {x.dtype for x in batch.images.values()} == {np.dtype(np.uint8)}
+    np.testing.assert_allclose(policy.infer(obs)["actions"], on_host.infer(obs)["actions"],
+                               rtol=1e-5, atol=1e-5)  # fmt: skip
+    # a masked-out camera is black in either range
+    blind = {**obs, "images": {c: v for c, v in obs["images"].items() if c != "front"}}
+    got, want = input_t(blind)["images"]["front"], host_t(blind)["images"]["front"]
+    np.testing.assert_array_equal(got, np.zeros_like(got))
+    np.testing.assert_array_equal(want, np.full_like(want, -1.0))
 
 
 def test_transforms_that_do_not_fit_the_model_are_refused(tokenizer):

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from data_pipeline.records import roundtrip_image
-from data_pipeline.transforms import InputTransform, load_prompt_tokenizer
+from data_pipeline.transforms import InputTransform, load_prompt_tokenizer, to_model_range
 from experiments import bench_serving, policies, run_robot, serve
 from panovla_jax import embodiment
 from panovla_jax.serving.client import PolicyClient
@@ -152,10 +152,13 @@ def test_serving_applies_the_training_input_transform(local_policy):
              "instruction": raw["prompt"]}  # fmt: skip
     want = training(frame)["observation"]
     got = local_policy._input_transform(raw)
+    # The policy's pixels stay uint8 until its sampler maps them on the device.
     for cam in embodiment.LOCAL_CAMERAS:
-        np.testing.assert_array_equal(got["images"][cam], want["images"][cam])
+        assert got["images"][cam].dtype == np.uint8
+        np.testing.assert_array_equal(to_model_range(got["images"][cam]), want["images"][cam])
         assert bool(got["image_masks"][cam])
-    for key in ("pano", "state", "tokenized_prompt", "tokenized_prompt_mask"):
+    np.testing.assert_array_equal(to_model_range(got["pano"]), want["pano"])
+    for key in ("state", "tokenized_prompt", "tokenized_prompt_mask"):
         np.testing.assert_array_equal(got[key], want[key])
 
 
@@ -207,10 +210,8 @@ def test_bench_serving_image_codec_option(capsys):
     raw = obs["images"]["front"]
     stored = roundtrip_image(raw, "jpeg", 50)
     assert not np.array_equal(stored, raw)  # noise does not survive JPEG at q50 unchanged
-    # The model's [-1, 1] pixels are the stored image's, at the raw size the model takes.
-    np.testing.assert_allclose(
-        np.asarray(batch.images["front"][0]), stored / 127.5 - 1.0, atol=1e-5
-    )
+    # The model's pixels are the stored image's, at the raw size the model takes.
+    np.testing.assert_array_equal(np.asarray(batch.images["front"][0]), stored)
 
 
 def test_serve_images_as_stored_reaches_the_policy(monkeypatch, capsys):

@@ -9,6 +9,9 @@ L prompt tokens, P panorama rows; the panorama has 2P columns):
   images[cam]            float32 [b, v, w, 3] in [-1, 1]
   image_masks[cam]       bool    [b]
   pano                   float32 [b, P, 2P, 3] in [-1, 1] (equirectangular)
+(a policy's observation may carry images and pano as uint8 [0, 255] instead, a quarter of the
+bytes to copy to the device; :meth:`Observation.in_model_range` maps them there, inside the
+compiled function, before the model reads them)
   pano_mask              bool    [b]
   state                  float32 [b, A] normalised, zero-padded
   tokenized_prompt       int32   [b, L]
@@ -41,6 +44,20 @@ class Observation:
     @property
     def batch_size(self) -> int:
         return self.state.shape[0]
+
+    def in_model_range(self) -> Observation:
+        """This observation with uint8 images and pano [0, 255] mapped to float32 [-1, 1], as
+        the data pipeline's ``to_model_range`` maps them on the host; float ones pass as they
+        are. Call it inside the jitted function, where the map fuses into the first read."""
+
+        def to_range(x):
+            if x.dtype != jnp.uint8:
+                return x
+            return x.astype(jnp.float32) / 127.5 - 1.0
+
+        return self.replace(
+            images={c: to_range(x) for c, x in self.images.items()}, pano=to_range(self.pano)
+        )
 
     @classmethod
     def from_dict(cls, data: Mapping) -> Observation:
