@@ -20,11 +20,11 @@ unfinished episode's shard files, if any, are ignored).
 ``--shift-target M`` records frames that break the tie between the robot's pose and the
 target's position on an expert's path (which a views estimator otherwise learns in place of
 the target: experiments/RESULTS.md): each frame before the grasp shows the target moved by
-U(±M) in world x and y, and its privileged state says where it was shown. The physics is
-restored after each such frame (the robot's states equal the unshifted episode's bit for bit;
-the free bodies' own settling can differ by under a millimetre), and the actions and stage
-annotations are the real episode's, so these frames are for the
-estimator, not for imitation, and a replay from the reset key does not reproduce them.
+U(±M) in world x and y, and its privileged state says where it was shown. Only what the cameras
+and the privileged state read is moved (``sim.body_shift``), never the physics, so the episode
+(states, actions, stage annotations, every other body) is the unshifted one bit for bit: these
+frames are for the estimator, not for imitation, and a replay from the reset key reproduces
+the motion but not the shown positions.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ import sys
 import time
 
 import jax
-import mujoco
 import numpy as np
 from tqdm import tqdm
 
@@ -45,6 +44,7 @@ from data_pipeline.schema import Episode
 from data_pipeline.transforms import PRIVILEGED_EXTRA
 from data_pipeline.writer import DatasetWriter
 from panovla_jax import embodiment
+from sim.body_shift import MAX_SHIFT, TARGETS, FreeBodyShift
 from sim.cameras import Cameras, frame_poses
 from sim.env import FISHEYE_CAMERA, MujocoEnv
 from sim.experts import (
@@ -58,11 +58,6 @@ from sim.experts import (
 )
 from sim.render import PANO_SOURCES
 from sim.tasks import TASKS, get_task
-
-# --shift-target: per task, the free body an estimator must locate and the stage (its grasp)
-# from which it is shown where it really is.
-SHIFT_TARGETS = {"move_pen": ("pen", "grasp_pen")}
-MAX_SHIFT = 0.2  # m: a shifted pen stays on its table
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -113,7 +108,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="render each frame before the grasp with the target moved by up to M metres in x "
         "and y (uniform; the robot's motion and the actions untouched) and record that position in "
         f"{PRIVILEGED_EXTRA!r}: frames in which the robot's pose does not say where the target "
-        f"is, for a position estimator (tasks: {', '.join(SHIFT_TARGETS)}; max {MAX_SHIFT})",
+        f"is, for a position estimator (tasks: {', '.join(TARGETS)}; max {MAX_SHIFT})",
     )  # fmt: skip
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
@@ -139,8 +134,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--detour must be in [0, {MAX_DETOUR}] m, got {args.detour}")
     if not 0.0 <= args.shift_target <= MAX_SHIFT:
         p.error(f"--shift-target must be in [0, {MAX_SHIFT}] m, got {args.shift_target}")
-    if args.shift_target > 0 and args.task not in SHIFT_TARGETS:
-        p.error(f"--shift-target applies to {', '.join(SHIFT_TARGETS)}, not {args.task!r}")
+    if args.shift_target > 0 and args.task not in TARGETS:
+        p.error(f"--shift-target applies to {', '.join(TARGETS)}, not {args.task!r}")
     return args
 
 
@@ -163,28 +158,17 @@ class Collector:
             pano_source=pano_source, keep_fisheye=keep_fisheye,
         )  # fmt: skip
         if shift_target > 0:
-            body, stage = SHIFT_TARGETS[task_name]
-            model = self.env.model
-            joint = model.body(body).jntadr[0]
-            if joint < 0 or model.jnt_type[joint] != mujoco.mjtJoint.mjJNT_FREE:
-                raise ValueError(f"{task_name}: body {body!r} has no free joint to shift")
-            self._shift_qpos = int(model.jnt_qposadr[joint])  # its x; y follows
+            body, stage = TARGETS[task_name]
+            self._shift = FreeBodyShift(self.env.model, body)
             self._shift_until = list(self.task.stages).index(stage)
 
     def _frame(self, env: MujocoEnv, rng: np.random.Generator | None):
         """A frame's render poses and privileged state; with shift_target, both as if the
-        target lay elsewhere (before its grasp), the physics state restored after."""
+        target lay elsewhere (before its grasp); the physics is not touched."""
         if rng is None or env.stages[self._shift_until]:
             return frame_poses(env.data), env.privileged_state()
-        qpos = env.data.qpos.copy()
-        env.data.qpos[self._shift_qpos : self._shift_qpos + 2] += rng.uniform(
-            -self.shift_target, self.shift_target, 2
-        )
-        mujoco.mj_kinematics(env.model, env.data)
-        out = frame_poses(env.data), env.privileged_state()
-        env.data.qpos[:] = qpos
-        mujoco.mj_forward(env.model, env.data)
-        return out
+        with self._shift.moved(env.data, rng.uniform(-self.shift_target, self.shift_target, 2)):
+            return frame_poses(env.data), env.privileged_state()
 
     def attempt(self, key, setting: str) -> dict:
         """One expert rollout (``run_episode``'s record, with the poses of every frame); the

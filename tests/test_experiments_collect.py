@@ -126,18 +126,24 @@ def test_shift_target_moves_only_the_shown_pen_before_its_grasp():
     pen_b = np.stack([p[:3] for _, p in b["frames"]])
     moved = np.linalg.norm(pen_b[:, :2] - pen_a[:, :2], axis=1)
     assert (moved[:grasp] > 0).all() and moved[:grasp].max() <= 0.1 * np.sqrt(2) + 1e-5
-    # The free bodies' own settling differs by under a millimetre after a shown frame's
-    # restore (the robot's states are equal bit for bit, above).
-    np.testing.assert_allclose(pen_b[grasp:], pen_a[grasp:], atol=1e-3)
-    np.testing.assert_allclose(pen_b[:, 2], pen_a[:, 2], atol=1e-3)  # heights stay the table's
-    np.testing.assert_allclose(  # the holder is where it is
-        np.stack([p[3:] for _, p in b["frames"]]),
-        np.stack([p[3:] for _, p in a["frames"]]),
-        atol=1e-3,
+    # The physics is never touched: from the grasp on, and everywhere but the pen's x and y,
+    # the frames are the plain episode's bit for bit.
+    np.testing.assert_array_equal(pen_b[grasp:], pen_a[grasp:])
+    np.testing.assert_array_equal(pen_b[:, 2], pen_a[:, 2])  # heights stay the table's
+    np.testing.assert_array_equal(  # the holder is where it is
+        np.stack([p[3:] for _, p in b["frames"]]), np.stack([p[3:] for _, p in a["frames"]])
     )
-    pen_geom = plain.env.model.body("pen").geomadr[0]
-    shown_a, shown_b = a["frames"][0][0].geom_xpos[pen_geom], b["frames"][0][0].geom_xpos[pen_geom]
-    assert np.linalg.norm(shown_b[:2] - shown_a[:2]) > 0  # the renderer is shown it elsewhere
+    model = plain.env.model
+    pen_geoms = np.flatnonzero(model.geom_bodyid == model.body("pen").id)
+    poses_a, poses_b = a["frames"][0][0], b["frames"][0][0]
+    # the renderer is shown the pen elsewhere, as far as its position moved, and nothing else
+    shown = poses_b.geom_xpos[pen_geoms] - poses_a.geom_xpos[pen_geoms]  # [g, 3] world
+    np.testing.assert_allclose(shown, np.broadcast_to(shown[0], shown.shape), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(shown[0]), moved[0], atol=1e-5)
+    assert moved[0] > 0
+    others = np.setdiff1d(np.arange(model.ngeom), pen_geoms)
+    np.testing.assert_array_equal(poses_b.geom_xpos[others], poses_a.geom_xpos[others])
+    np.testing.assert_array_equal(poses_b.cam_xpos, poses_a.cam_xpos)
     with pytest.raises(SystemExit):
         collect.parse_args(["--task", "move_block", "--episodes", "1", "--out", "x",
                             "--shift-target", "0.1"])  # fmt: skip
