@@ -26,16 +26,16 @@ def env():
 def test_a_target_reader_has_gain_one_and_a_pose_reader_gain_zero(env):
     where = shift_gain.target_slice(env)
     reader = shift_gain.shift_gains(
-        env, lambda e: e.privileged_state()[where], frames=2, shift=0.1, progress=False
+        env, lambda e: e.privileged_state()[where], frames=1, shift=0.1, progress=False
     )
-    assert reader["frames"] + reader["skipped"] == 2 and reader["frames"] >= 1
+    assert reader["frames"] == 1 and reader["skipped"] == 0
     for axis in shift_gain.AXES:
         np.testing.assert_allclose(reader["gain"][axis], 1.0, atol=1e-3)
     np.testing.assert_allclose(reader["error_cm"], 0.0, atol=1e-3)
     # reads where the robot stands, as the shortcut does: blind to the target's move
     base = env.index.base_qpos[:2]
     pose = shift_gain.shift_gains(
-        env, lambda e: np.array(e.data.qpos[base]), frames=2, shift=0.1, progress=False
+        env, lambda e: np.array(e.data.qpos[base]), frames=1, shift=0.1, progress=False
     )
     for axis in shift_gain.AXES:
         np.testing.assert_allclose(pose["gain"][axis], 0.0, atol=1e-9)
