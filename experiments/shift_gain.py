@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -31,8 +30,9 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from data_pipeline.manifest import write_json_atomic
 from experiments import policies
-from sim.body_shift import TARGETS, FreeBodyShift, base_to_world
+from sim.body_shift import MAX_SHIFT, TARGETS, FreeBodyShift, base_to_world
 from sim.cameras import Cameras
 from sim.env import MujocoEnv
 from sim.experts import make_expert
@@ -152,8 +152,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--task: shift_gain knows the target of {', '.join(TARGETS)}, not {args.task!r}")
     if args.frames < 1:
         p.error(f"--frames must be >= 1, got {args.frames}")
-    if not 0 < args.shift <= 0.2:
-        p.error(f"--shift must be in (0, 0.2] m (the target stays on its table), got {args.shift}")
+    if not 0 < args.shift <= MAX_SHIFT:
+        p.error(f"--shift must be in (0, {MAX_SHIFT}] m (the target stays on its table), "
+                f"got {args.shift}")  # fmt: skip
     if not 0 <= args.near[0] < args.near[1]:
         p.error(f"--near must be 0 <= MIN < MAX, got {args.near}")
     return args
@@ -190,21 +191,17 @@ def main(argv=None) -> int:
         },
     }
     s = report["summary"]
-    line = ", ".join(
-        f"{a} gain {s[f'gain_{a}']['median']:.2f} (IQR {s[f'gain_{a}']['q25']:.2f}"
-        f"–{s[f'gain_{a}']['q75']:.2f})"
-        for a in AXES
-        if out["frames"]
-    )
-    print(f"{args.checkpoint}: {out['frames']} frames ({out['skipped']} episodes ended first)"
-          + (f"; estimate error median {s['error_cm']['median']:.1f} cm; {line}"
-             if out["frames"] else ""))  # fmt: skip
+    line = f"{args.checkpoint}: {out['frames']} frames ({out['skipped']} episodes ended first)"
+    if out["frames"]:
+        line += f"; estimate error median {s['error_cm']['median']:.1f} cm"
+        for a in AXES:
+            g = s[f"gain_{a}"]
+            line += f"; {a} gain {g['median']:.2f} (IQR {g['q25']:.2f}–{g['q75']:.2f})"
+    print(line)
     print("gain 1: the estimate follows the target; 0: it reads something else")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(args.out).with_suffix(".tmp")
-        tmp.write_text(json.dumps(report, indent=1))
-        tmp.replace(args.out)
+        write_json_atomic(Path(args.out), report)
     return 0
 
 

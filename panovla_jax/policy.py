@@ -285,22 +285,15 @@ def _check_sample(sample, expected: dict) -> dict:
     out = {}
     for key, spec in flat_expected.items():
         x = np.asarray(flat[key])
-        if x.dtype == np.uint8 and _is_pixels(key):
-            # Pixels as stored [0, 255]: the sampler maps them on the device
-            # (Observation.in_model_range), so they travel as a quarter of the bytes.
-            if x.shape != spec.shape:
-                raise PolicyError(
-                    f"input_transform produced {key} as {x.dtype} {x.shape}; the model takes "
-                    f"{spec.shape} (do the transforms match the checkpoint's config?)"
-                )
-            out[key] = x
-            continue
-        if x.shape != spec.shape or not np.can_cast(x.dtype, spec.dtype, "same_kind"):
+        # Pixels as stored [0, 255] stay so: the sampler maps them on the device
+        # (Observation.in_model_range), so they travel as a quarter of the bytes.
+        stored = x.dtype == np.uint8 and _is_pixels(key)
+        if x.shape != spec.shape or not (stored or np.can_cast(x.dtype, spec.dtype, "same_kind")):
             raise PolicyError(
                 f"input_transform produced {key} as {x.dtype} {x.shape}; the model takes "
                 f"{spec.dtype} {spec.shape} (do the transforms match the checkpoint's config?)"
             )
-        out[key] = x.astype(spec.dtype, copy=False)
+        out[key] = x if stored else x.astype(spec.dtype, copy=False)
     return traverse_util.unflatten_dict(out, sep="/")
 
 

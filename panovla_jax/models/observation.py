@@ -9,15 +9,16 @@ L prompt tokens, P panorama rows; the panorama has 2P columns):
   images[cam]            float32 [b, v, w, 3] in [-1, 1]
   image_masks[cam]       bool    [b]
   pano                   float32 [b, P, 2P, 3] in [-1, 1] (equirectangular)
-(a policy's observation may carry images and pano as uint8 [0, 255] instead, a quarter of the
-bytes to copy to the device; :meth:`Observation.in_model_range` maps them there, inside the
-compiled function, before the model reads them)
   pano_mask              bool    [b]
   state                  float32 [b, A] normalised, zero-padded
   tokenized_prompt       int32   [b, L]
   tokenized_prompt_mask  bool    [b, L]
   actions                float32 [b, H, A] normalised, zero-padded
   action_mask            bool    [b, H] chunk validity (False past the episode end)
+
+A policy's observation may carry images and pano as uint8 [0, 255] instead, a quarter of the
+bytes to copy to the device; :meth:`Observation.in_model_range` maps them to [-1, 1] inside the
+compiled function, before the model reads them.
 """
 
 from __future__ import annotations
