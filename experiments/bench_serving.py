@@ -89,7 +89,12 @@ def run(policy: Policy, *, requests: int, warmup: int, image_hw, pano_h: int,
     batch, _ = policy.prepare_batch([obs])
     sample_ms = timed(lambda: policy.sample(batch).block_until_ready(), requests, warmup,
                       "sample_actions", progress)  # fmt: skip
-    infer_ms = timed(lambda: policy.infer(obs), requests, warmup, "policy.infer", progress)
+    stages = []  # Policy.infer's own split of each call: input, sample, output (ms)
+
+    def infer():
+        stages.append(policy.infer(obs)["policy_timing"])
+
+    infer_ms = timed(infer, requests, warmup, "policy.infer", progress)
     server_infer = []
     with ServerThread(PolicyServer(policy, port=0, metadata=policy.metadata, workers=1)) as srv:
         with PolicyClient(srv.address) as client:
@@ -119,6 +124,11 @@ def run(policy: Policy, *, requests: int, warmup: int, image_hw, pano_h: int,
         "compile_s": compile_s,
         "sample_actions_ms": stats(sample_ms),
         "policy_infer_ms": stats(infer_ms),
+        # Where Policy.infer's time beyond the sampler goes, p50 of each stage.
+        "policy_stages_ms_p50": {
+            k: float(np.percentile([t[k] for t in stages[warmup:]], 50))
+            for k in ("input_ms", "sample_ms", "output_ms")
+        },
         "loopback_ms": stats(loop_ms),
         "server_infer_ms": stats(server_infer[warmup:]),
     }

@@ -462,7 +462,10 @@ class Policy:
                 where = "" if len(checked) == 1 else f"observation {i}: "
                 raise ObservationError(f"{where}'prompt': {e}") from None
             samples.append(_check_sample(sample, self._expected))
-        batch = jax.tree.map(lambda *xs: np.stack(xs), *samples)
+        if len(samples) == 1:  # a served request: views with a batch axis, no copies
+            batch = jax.tree.map(lambda x: x[None], samples[0])
+        else:
+            batch = jax.tree.map(lambda *xs: np.stack(xs), *samples)
         states = np.stack([obs["state"] for obs in checked])  # [b, 17]
         return Observation.from_dict(batch), states
 

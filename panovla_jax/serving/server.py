@@ -16,8 +16,8 @@ Compatible with ``openpi_client.websocket_client_policy.WebsocketClientPolicy``:
 4. ``GET /healthz`` over plain HTTP on the same port answers ``200 OK`` (the server listens
    only once the policy is warm).
 
-Nothing that grows with a message runs on the event loop: decoding and validation run on a
-decode thread, inference on a pool of inference threads, so a huge message or a slow request
+Nothing that grows with a message runs on the event loop: decoding, validation, inference and
+the reply's encoding run on a pool of inference threads, so a huge message or a slow request
 never stalls other connections, pings or health checks. Messages over ``max_message_bytes``
 are refused by the websocket layer from the frame header, and the socket is dropped at once,
 so the payload is never read; the cap is in the metadata (``max_message_bytes``). A client
@@ -171,25 +171,20 @@ class PolicyServer:
             self._count(open_connections=-1)
             log.info("client %s disconnected", peer)
 
-    def _decode_and_validate(self, message: bytes):
-        """On the decode thread: the observation, or DecodeError / ObservationError."""
-        obs = protocol.unpackb(message)
-        self.policy.validate(obs)
-        return obs
-
-    async def _answer(self, loop, message, start: float, prev_total_ms):
-        """(reply, ok): packed bytes for a served request, else the error text."""
-        if isinstance(message, str):
-            return "undecodable message: expected a binary msgpack message, got text", False
+    def _serve(self, message: bytes, start: float, prev_total_ms) -> tuple[bytes | str, bool]:
+        """On an inference thread, one request from its bytes to its reply's: (packed reply,
+        True), or (the error text, False). One hand-off from the event loop per request: a
+        second one (decoding on its own thread) cost as much as the decoding itself."""
         try:
-            obs = await loop.run_in_executor(self._decoder, self._decode_and_validate, message)
+            obs = protocol.unpackb(message)
+            self.policy.validate(obs)
         except protocol.DecodeError as e:
             return f"undecodable message: {e}", False
         except ObservationError as e:
             return f"invalid observation: {e}", False
         decoded = time.perf_counter()
         try:
-            result = await loop.run_in_executor(self._executor, self.policy.infer, obs)
+            result = self.policy.infer(obs)
         except ObservationError as e:
             return f"invalid observation: {e}", False
         except Exception as e:  # the policy failed; the server and the connection go on
@@ -211,14 +206,19 @@ class PolicyServer:
             log.exception("cannot encode a reply")
             return f"inference failed: cannot encode the reply: {e}", False
 
+    async def _answer(self, loop, message, start: float, prev_total_ms):
+        """(reply, ok): packed bytes for a served request, else the error text."""
+        if isinstance(message, str):
+            return "undecodable message: expected a binary msgpack message, got text", False
+        return await loop.run_in_executor(self._executor, self._serve, message, start,
+                                          prev_total_ms)  # fmt: skip
+
     # -- running -------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event | None = None, ready=None) -> None:
         """Serve until ``stop`` is set (forever when None); ``ready(server)`` once listening."""
         self._executor = concurrent.futures.ThreadPoolExecutor(
             self._workers, thread_name_prefix="policy"
         )
-        # Decode threads: a huge message is decoded there instead of blocking the loop.
-        self._decoder = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="decode")
         try:
             async with serve(
                 self._handle,
@@ -238,7 +238,6 @@ class PolicyServer:
                     await stop.wait()
         finally:
             self._executor.shutdown(wait=True, cancel_futures=True)
-            self._decoder.shutdown(wait=True, cancel_futures=True)
 
     def serve_forever(self, ready=None) -> None:
         """Blocking: serve until interrupted (Ctrl-C or SIGTERM)."""
