@@ -1,7 +1,8 @@
 """Can the local views locate the target? A supervised probe of the model's image route.
 
 `python -m experiments.probe_views --data DIR [--camera front] [--variant tiny/14] [--size 28]
-    [--heldout-episodes 30] [--every 4] [--steps 1500] [--out FILE.json] [--save-encoder DIR]`
+    [--heldout-episodes 30] [--every 4] [--steps 1500] [--out FILE.json] [--save-encoder DIR]
+    [--frames FILE.npz]`
 
 An image policy can only drive to the pen if its local views tell it where the pen is, to about
 the stop tolerance (a few centimetres). This trains, from scratch, the model's own image encoder
@@ -20,6 +21,11 @@ still fails to approach has a learning problem, not a visibility one.
 ``image_encoder=DIR frozen=siglip_body`` in a training config whose ``model.siglip_variant`` and
 ``model.image_size`` are these.
 
+``--frames FILE.npz`` keeps the decoded split (the camera's recorded frames and the targets),
+written the first time and read after: other encoders and sizes are then probed without decoding
+the dataset again, or on a machine that does not have it (a GPU's, where a dataset of 1.8 GB does
+not travel and a frame file of one camera does).
+
 ``size`` below the recorded side resamples by area averaging (each output pixel the mean of the
 recorded pixels it covers), which is close to, not the same as, rendering at that size.
 """
@@ -30,6 +36,7 @@ import argparse
 import json
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -56,20 +63,22 @@ def area_resize(images: np.ndarray, size: int) -> np.ndarray:
     return images.reshape(len(images), size, k, size, k, 3).astype(np.float32).mean((2, 4))
 
 
-def load_frames(ds: Dataset, episodes: list[dict], camera: str, size: int, every: int):
-    """(images [n, size, size, 3] float32 in [-1, 1], targets [n, 2k] x/y of each tracked body
-    in the current base frame, settings [n]) from every ``every``-th frame of ``episodes`` before
-    their grasp (the second stage's first frame; the whole episode if it never came)."""
-    if camera not in ds.features["images"]:
-        raise DatasetError(
-            f"{ds.root}: no camera {camera!r} (it has {sorted(ds.features['images'])})"
-        )
-    if PRIVILEGED_EXTRA not in ds.features.get("extras", {}):
-        raise DatasetError(
-            f"{ds.root}: no {PRIVILEGED_EXTRA!r} extra (the bodies' positions); collect again"
-        )
+def load_frames(episodes: list[tuple[Dataset, dict]], camera: str, every: int):
+    """(images uint8 [n, s, s, 3] as recorded, targets [n, 2k] x/y of each tracked body in the
+    current base frame, settings [n]) from every ``every``-th frame of ``episodes`` (pairs of a
+    dataset and one of its episodes) before their grasp (the second stage's first frame; the
+    whole episode if it never came)."""
+    for ds in {id(ds): ds for ds, _ in episodes}.values():
+        if camera not in ds.features["images"]:
+            raise DatasetError(
+                f"{ds.root}: no camera {camera!r} (it has {sorted(ds.features['images'])})"
+            )
+        if PRIVILEGED_EXTRA not in ds.features.get("extras", {}):
+            raise DatasetError(
+                f"{ds.root}: no {PRIVILEGED_EXTRA!r} extra (the bodies' positions); collect again"
+            )
     images, targets, settings = [], [], []
-    for e in episodes:
+    for ds, e in episodes:
         for t in range(0, frames_before_stage(e, 1), every):
             frame = ds.frame(e["start"] + t)
             images.append(frame["images"][camera])
@@ -77,9 +86,47 @@ def load_frames(ds: Dataset, episodes: list[dict], camera: str, size: int, every
             targets.append(positions[:, :2].reshape(-1))
             settings.append(e["spatial_setting"])
     if not images:
-        raise DatasetError(f"{ds.root}: no frames to probe")
-    x = area_resize(np.stack(images), size) / 127.5 - 1.0
-    return x, np.stack(targets), settings
+        raise DatasetError("no frames to probe")
+    return np.stack(images), np.stack(targets), settings
+
+
+def model_range(images: np.ndarray, size: int) -> np.ndarray:
+    """uint8 [n, s, s, 3] → float32 [n, size, size, 3] in [-1, 1], as the encoder reads them."""
+    return area_resize(images, size) / 127.5 - 1.0
+
+
+# What a frame file records besides the arrays; a file made with other values is refused.
+FRAME_KEYS = ("task", "camera", "every", "heldout_episodes", "train_episodes")
+_FRAME_ARRAYS = ("train_images", "train_targets", "held_images", "held_targets", "held_settings")
+
+
+def save_frames(path: Path, frames: dict, meta: dict) -> None:
+    """Write the loaded split (``frames``: train/held images, targets, settings) to ``path``
+    (.npz, written whole or not at all), so that other encoders and sizes are probed on a
+    machine without the dataset, or without decoding it again."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, meta=json.dumps(meta), **frames)
+    tmp.replace(path)
+
+
+def read_frames(path: Path, expected: dict) -> tuple[dict, dict]:
+    """(frames, meta) of a file :func:`save_frames` wrote; ValueError naming the first field
+    whose recorded value differs from ``expected``."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            frames = {k: z[k] for k in z.files if k != "meta"}
+    except (zipfile.BadZipFile, KeyError, ValueError):  # ValueError: not .npy, .npz or JSON
+        raise ValueError(f"{path}: not a frame file of experiments.probe_views") from None
+    missing = [k for k in _FRAME_ARRAYS if k not in frames]
+    if missing:
+        raise ValueError(f"{path}: lacks {', '.join(missing)}")
+    for key in FRAME_KEYS:
+        if meta.get(key) != expected[key]:
+            raise ValueError(f"{path}: recorded with {key} {meta.get(key)!r}, asked for "
+                             f"{expected[key]!r}")  # fmt: skip
+    return frames, meta
 
 
 def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: float, seed: int):
@@ -171,9 +218,44 @@ def _summary(err, diff, base, sel) -> dict | None:
     }
 
 
+def _load_split(args, expected: dict) -> tuple[dict, dict]:
+    """Decode the training and held-out frames of the datasets (their episodes in order, the
+    last ``heldout_episodes`` held out): (frames, meta) as a frame file holds them."""
+    episodes = []
+    for root in args.data:
+        ds = Dataset(root)
+        episodes += [(ds, e) for e in ds.episodes if e["task"] == args.task]
+    if len(episodes) <= args.heldout_episodes:
+        raise DatasetError(f"{', '.join(args.data)}: {len(episodes)} {args.task} episodes, need "
+                           f"more than --heldout-episodes {args.heldout_episodes}")  # fmt: skip
+    train, held = episodes[: -args.heldout_episodes], episodes[-args.heldout_episodes :]
+    if args.train_episodes > len(train):
+        raise DatasetError(f"--train-episodes {args.train_episodes}: only {len(train)} episodes "
+                           "are left for training")  # fmt: skip
+    train = train[: args.train_episodes or None]
+    x, y, _ = load_frames(train, args.camera, args.every)
+    hx, hy, held_settings = load_frames(held, args.camera, args.every)
+    frames = {"train_images": x, "train_targets": y, "held_images": hx, "held_targets": hy,
+              "held_settings": np.array(held_settings)}  # fmt: skip
+    data = str(args.data[0]) if len(args.data) == 1 else [str(d) for d in args.data]
+    return frames, {**expected, "data": data, "train_episodes_used": len(train)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True, help="dataset (experiments.collect) with the extra")
+    p.add_argument(
+        "--data", nargs="+",
+        help="dataset(s) (experiments.collect) with the extra; several are read as one, in order",
+    )  # fmt: skip
+    p.add_argument(
+        "--train-episodes", type=int, default=0,
+        help="train on the first N episodes before the held-out ones (0: all of them)",
+    )  # fmt: skip
+    p.add_argument(
+        "--frames", metavar="FILE.npz",
+        help="the decoded frames: read from FILE if it exists (no --data needed), else written "
+        "there after decoding --data (to probe other encoders or sizes without the dataset)",
+    )  # fmt: skip
     p.add_argument("--task", default="move_pen", choices=sorted(TASK_BODIES))
     p.add_argument("--camera", default="front", choices=embodiment.LOCAL_CAMERAS)
     p.add_argument("--variant", default="tiny/14", help="SigLIP variant (the CPU tier's tiny/14)")
@@ -188,23 +270,31 @@ def main(argv=None) -> int:
     p.add_argument("--out", help="write the result as JSON here")
     p.add_argument("--save-encoder", help="keep the trained SigLIP here (encoder_checkpoint)")
     args = p.parse_args(argv)
-    if min(args.steps, args.every, args.heldout_episodes, args.batch) < 1 or args.size < 0:
+    if (min(args.steps, args.every, args.heldout_episodes, args.batch) < 1
+            or min(args.size, args.train_episodes) < 0):  # fmt: skip
         print(f"probe_views: --steps {args.steps}, --every {args.every}, --heldout-episodes "
               f"{args.heldout_episodes} and --batch {args.batch} must be >= 1, --size "
-              f"{args.size} >= 0", file=sys.stderr)  # fmt: skip
+              f"{args.size} and --train-episodes {args.train_episodes} >= 0",
+              file=sys.stderr)  # fmt: skip
         return 2
+    expected = {"task": args.task, "camera": args.camera, "every": args.every,
+                "heldout_episodes": args.heldout_episodes,
+                "train_episodes": args.train_episodes}  # fmt: skip
+    frames_path = Path(args.frames) if args.frames else None
     try:
-        ds = Dataset(args.data)
-        episodes = [e for e in ds.episodes if e["task"] == args.task]
-        if len(episodes) <= args.heldout_episodes:
-            raise DatasetError(f"{args.data}: {len(episodes)} {args.task} episodes, need more "
-                               f"than --heldout-episodes {args.heldout_episodes}")  # fmt: skip
-        recorded = ds.features["images"][args.camera]["shape"][0]
+        if frames_path is not None and frames_path.exists():
+            frames, meta = read_frames(frames_path, expected)
+        elif not args.data:
+            raise ValueError("--data is required unless --frames names an existing file")
+        else:
+            frames, meta = _load_split(args, expected)
+            if frames_path is not None:
+                save_frames(frames_path, frames, meta)
+        recorded = int(frames["train_images"].shape[1])
         size = args.size or recorded
-        train = episodes[: -args.heldout_episodes]
-        held = episodes[-args.heldout_episodes :]
-        x, y, _ = load_frames(ds, train, args.camera, size, args.every)
-        hx, hy, held_settings = load_frames(ds, held, args.camera, size, args.every)
+        x, y = model_range(frames["train_images"], size), frames["train_targets"]
+        hx, hy = model_range(frames["held_images"], size), frames["held_targets"]
+        held_settings = [str(v) for v in frames["held_settings"]]
     except (DatasetError, FileNotFoundError, OSError, KeyError, ValueError) as e:
         print(f"probe_views: {e}", file=sys.stderr)
         return 2
@@ -222,7 +312,7 @@ def main(argv=None) -> int:
         return 2
     baseline = y.mean(0)
     result = {
-        "data": args.data,
+        "data": meta["data"],
         "camera": args.camera,
         "recorded": recorded,
         "size": size,
@@ -230,7 +320,8 @@ def main(argv=None) -> int:
         "steps": args.steps,
         "train_frames": len(x),
         "heldout_frames": len(hx),
-        "heldout_episodes": len(held),
+        "heldout_episodes": args.heldout_episodes,
+        "train_episodes": meta.get("train_episodes_used"),
         "near_m": args.near,
         "train": errors(predict(x), y, bodies, ["all"] * len(x), args.near, baseline),
         "heldout": errors(predict(hx), hy, bodies, held_settings, args.near, baseline),
@@ -257,7 +348,7 @@ def main(argv=None) -> int:
         from panovla_jax.models import encoder_checkpoint
 
         meta = {"kind": "siglip", "variant": args.variant, "image_size": size,
-                "camera": args.camera, "data": args.data, "steps": args.steps,
+                "camera": args.camera, "data": meta["data"], "steps": args.steps,
                 "heldout": result["heldout"]}  # fmt: skip
         encoder_checkpoint.save(args.save_encoder, encoder, meta)
         print(f"wrote the encoder to {args.save_encoder}")

@@ -122,3 +122,49 @@ def test_a_saved_encoder_lays_over_the_policy_all_but_its_head(data, tmp_path):
     with pytest.raises(ValueError, match="image_encoder=PATH"):
         bare.check_frozen_sources()
     configs.apply_overrides(bare, [f"image_encoder={enc}"]).check_frozen_sources()
+
+
+def test_a_frame_file_stands_in_for_the_dataset(data, tmp_path, capsys):
+    """Probing from the frame file gives what probing the dataset gives, without the dataset;
+    a file recorded with other settings is refused by name."""
+    frames = tmp_path / "front.npz"
+    common = ["--heldout-episodes", "1", "--every", "8", "--steps", "3", "--size", "14"]
+    first, second = tmp_path / "a.json", tmp_path / "b.json"
+    assert probe_views.main(["--data", str(data), "--frames", str(frames), *common,
+                             "--out", str(first)]) == 0  # fmt: skip
+    assert frames.exists()
+    assert probe_views.main(["--frames", str(frames), *common, "--out", str(second)]) == 0
+    a, b = json.loads(first.read_text()), json.loads(second.read_text())
+    a.pop("seconds"), b.pop("seconds")
+    assert a == b and a["data"] == str(data)
+    capsys.readouterr()
+    assert probe_views.main(["--frames", str(frames), "--heldout-episodes", "1", "--every", "4",
+                             "--steps", "3"]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "every 8" in err and "asked for 4" in err and err.count("\n") == 1
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    assert probe_views.main(["--frames", str(bad), *common]) == 2
+    assert "not a frame file" in capsys.readouterr().err
+    assert probe_views.main(["--heldout-episodes", "1"]) == 2
+    assert "--data is required" in capsys.readouterr().err
+
+
+def test_several_datasets_read_as_one_and_training_limited_to_the_first_episodes(data, tmp_path,
+                                                                              capsys):  # fmt: skip
+    """The same 3 episodes twice, the last held out, training on the first 2: the split of the
+    one dataset with its last episode held out, frame for frame."""
+    common = ["--heldout-episodes", "1", "--every", "8", "--steps", "3", "--size", "14"]
+    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    assert probe_views.main(["--data", str(data), *common, "--out", str(one)]) == 0
+    assert probe_views.main(["--data", str(data), str(data), "--train-episodes", "2", *common,
+                             "--out", str(two)]) == 0  # fmt: skip
+    a, b = json.loads(one.read_text()), json.loads(two.read_text())
+    assert b["data"] == [str(data), str(data)] and a["train_episodes"] == b["train_episodes"] == 2
+    for key in ("train_frames", "heldout_frames", "train", "heldout"):
+        assert a[key] == b[key], key
+    capsys.readouterr()
+    assert probe_views.main(["--data", str(data), str(data), "--train-episodes", "6",
+                             *common]) == 2  # fmt: skip
+    err = capsys.readouterr().err
+    assert "--train-episodes 6: only 5 episodes" in err and err.count("\n") == 1
