@@ -49,7 +49,9 @@ from sim.cameras import Cameras, frame_poses
 from sim.env import FISHEYE_CAMERA, MujocoEnv
 from sim.experts import (
     DETOUR_LABELS,
+    GRASP_DWELL,
     MAX_DETOUR,
+    MAX_GRASP_DWELL,
     MAX_STANDOFF,
     ActionNoise,
     ArmIK,
@@ -93,6 +95,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         "max 0.08), so that the arm reaches from varied base poses",
     )  # fmt: skip
     p.add_argument(
+        "--grasp-dwell", type=int, default=GRASP_DWELL, metavar="N",
+        help=f"control steps a top-down pick holds at the grasp pose before the gripper closes "
+        f"(default {GRASP_DWELL}; max {MAX_GRASP_DWELL})",
+    )  # fmt: skip
+    p.add_argument(
         "--detour", type=float, default=0.0, metavar="M",
         help=f"each drive first settles on a decoy goal up to M metres off its goal (uniform in "
         f"x and y; max {MAX_DETOUR}) while the recorded base commands already aim at the goal: "
@@ -130,6 +137,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--max-steps must be >= 1, got {args.max_steps}")
     if not 0.0 <= args.standoff <= MAX_STANDOFF:
         p.error(f"--standoff must be in [0, {MAX_STANDOFF}] m, got {args.standoff}")
+    if not 0 <= args.grasp_dwell <= MAX_GRASP_DWELL:
+        p.error(f"--grasp-dwell must be in [0, {MAX_GRASP_DWELL}] steps, got {args.grasp_dwell}")
     if not 0.0 <= args.detour <= MAX_DETOUR:
         p.error(f"--detour must be in [0, {MAX_DETOUR}] m, got {args.detour}")
     if not 0.0 <= args.shift_target <= MAX_SHIFT:
@@ -146,13 +155,13 @@ class Collector:
         self, task_name: str, *, image_size: int, pano_height: int, max_steps=None,
         pano_source: str = "direct", keep_fisheye: bool = False,
         noise: ActionNoise | None = None, standoff: float = 0.0, detour: float = 0.0,
-        detour_labels: str = "goal", shift_target: float = 0.0,
+        detour_labels: str = "goal", shift_target: float = 0.0, grasp_dwell: int = GRASP_DWELL,
     ):  # fmt: skip
         self.task = get_task(task_name)
         self.noise = noise
         self.shift_target = shift_target
         self.env = MujocoEnv(task_name, max_steps=max_steps)
-        self.expert = make_expert(self.env, ArmIK(), standoff, detour, detour_labels)
+        self.expert = make_expert(self.env, ArmIK(), standoff, detour, detour_labels, grasp_dwell)
         self.cameras = Cameras(
             self.env.model, self.env.sim.geom_class, image_size, pano_height,
             pano_source=pano_source, keep_fisheye=keep_fisheye,
@@ -242,6 +251,7 @@ def main(argv=None) -> int:
         detour=args.detour,
         detour_labels=args.detour_labels,
         shift_target=args.shift_target,
+        grasp_dwell=args.grasp_dwell,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)

@@ -51,6 +51,10 @@ MAX_DETOUR = 0.1
 # each state reached (DART's split), or "executed", the detour itself (a recovery the
 # demonstration really makes).
 DETOUR_LABELS = ("goal", "executed")
+# Control steps a top-down pick holds at the grasp pose before the gripper closes: the default,
+# and the most an expert may be given (2 s).
+GRASP_DWELL = 3
+MAX_GRASP_DWELL = 50
 # Per-step cap of an arm joint target change: the embodiment's joint speed limit.
 MAX_JOINT_STEP = embodiment.PIPER_JOINT_VELOCITY_LIMIT * DT
 
@@ -238,7 +242,7 @@ class Expert(abc.ABC):
 
     def __init__(
         self, env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0,
-        detour: float = 0.0, detour_labels: str = "goal",
+        detour: float = 0.0, detour_labels: str = "goal", grasp_dwell: int = GRASP_DWELL,
     ):  # fmt: skip
         if not 0.0 <= standoff <= MAX_STANDOFF:
             raise ValueError(f"standoff must be in [0, {MAX_STANDOFF}] m, got {standoff}")
@@ -248,8 +252,15 @@ class Expert(abc.ABC):
             raise ValueError(
                 f"detour_labels must be one of {', '.join(DETOUR_LABELS)}, got {detour_labels!r}"
             )
+        if not (isinstance(grasp_dwell, int) and 0 <= grasp_dwell <= MAX_GRASP_DWELL):
+            raise ValueError(
+                f"grasp_dwell must be an int in [0, {MAX_GRASP_DWELL}] steps, got {grasp_dwell!r}"
+            )
         self.env = env
         self.ik = ik or ArmIK()
+        # Steps at the grasp pose before the close. A cloned policy whose descent lags its
+        # gripper by more than this closes above the object (experiments/RESULTS.md, P26).
+        self.grasp_dwell = grasp_dwell
         # m: each pick/place drive goal is moved by up to this, forward and sideways in the
         # base frame (uniform), so that the arm reaches from varied base poses (see stop_for).
         self.standoff = float(standoff)
@@ -521,7 +532,7 @@ class Expert(abc.ABC):
         yield from self.grip_cmd(arm, False, steps=1)
         yield from self.move_tcp(arm, above, rot)
         yield from self.move_tcp(arm, [obj_pos[0], obj_pos[1], grasp_z], rot, speed=0.15)
-        yield from self.hold(3)
+        yield from self.hold(self.grasp_dwell)
         yield from self.grip_cmd(arm, True, steps=12)
         yield from self.move_tcp(arm, [obj_pos[0], obj_pos[1], grasp_z + lift], rot, speed=0.15)
 
@@ -691,17 +702,18 @@ EXPERTS: dict[str, type[Expert]] = {
 
 def make_expert(
     env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0, detour: float = 0.0,
-    detour_labels: str = "goal",
+    detour_labels: str = "goal", grasp_dwell: int = GRASP_DWELL,
 ) -> Expert:  # fmt: skip
     """The scripted expert of the env's task (``standoff``: see :meth:`Expert.stop_for`;
-    ``detour``, ``detour_labels``: see :meth:`Expert.drive`)."""
+    ``detour``, ``detour_labels``: see :meth:`Expert.drive`; ``grasp_dwell``: control steps a
+    top-down pick holds at the grasp pose before closing)."""
     try:
         cls = EXPERTS[env.task.name]
     except KeyError:
         raise KeyError(
             f"no expert for task {env.task.name!r}; experts exist for: {', '.join(EXPERTS)}"
         ) from None
-    return cls(env, ik, standoff, detour, detour_labels)
+    return cls(env, ik, standoff, detour, detour_labels, grasp_dwell)
 
 
 def run_episode(

@@ -130,6 +130,9 @@ def test_collect_writes_annotated_episodes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         collect.main(args + ["--episodes", "1", "--out", str(out), "--standoff", "0.5"])
     assert "--standoff must be in [0, 0.08] m, got 0.5" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        collect.main(args + ["--episodes", "1", "--out", str(out), "--grasp-dwell", "99"])
+    assert "--grasp-dwell must be in [0, 50] steps, got 99" in capsys.readouterr().err
 
 
 def test_expert_sweep_reports_success_and_mode_usage():
@@ -174,6 +177,36 @@ def test_a_standoff_varies_where_the_arm_grasps_from_and_the_expert_still_succee
         run_episode(env, jittered, keys[0])
     with pytest.raises(ValueError, match="standoff"):
         make_expert(env, _ik(), standoff=MAX_STANDOFF + 0.01)
+
+
+def test_a_grasp_dwell_holds_the_grasp_pose_longer_before_the_close():
+    """The pick holds its pose for grasp_dwell steps, then closes: 7 steps later with 10 than
+    with the default 3, the arm still through the dwell, and the pick still succeeds."""
+    from panovla_jax import embodiment
+    from sim.experts import GRASP_DWELL, MAX_GRASP_DWELL
+
+    env = MujocoEnv("move_pen")
+    grip = embodiment.ACTION.gripper.start + 1
+    arm = embodiment.ACTION.arm
+
+    def first_close(dwell):
+        out = run_episode(env, make_expert(env, _ik(), grasp_dwell=dwell), jax.random.key(310),
+                          setting="front", record=True)  # fmt: skip
+        assert out["success"]
+        a = out["actions"]
+        return int(np.nonzero(a[:, grip] > 0.5)[0][0]), a
+
+    short, b = first_close(GRASP_DWELL)
+    long, a = first_close(10)
+    assert long - short == 10 - GRASP_DWELL
+    held = a[long - 10 : long, arm]
+    np.testing.assert_array_equal(held, np.broadcast_to(held[0], held.shape))
+    # The same grasp pose, reached by the same descent: only the wait before the close differs.
+    np.testing.assert_array_equal(a[long, arm], b[short, arm])
+    np.testing.assert_array_equal(a[: short - GRASP_DWELL], b[: short - GRASP_DWELL])
+    for bad in (-1, MAX_GRASP_DWELL + 1, 2.5):
+        with pytest.raises(ValueError, match="grasp_dwell"):
+            make_expert(env, _ik(), grasp_dwell=bad)
 
 
 def test_a_detour_records_the_correction_toward_the_real_goal_and_still_succeeds():
