@@ -284,6 +284,10 @@ def main(argv=None) -> int:
     try:
         if frames_path is not None and frames_path.exists():
             frames, meta = read_frames(frames_path, expected)
+            recorded_from = meta["data"] if isinstance(meta["data"], list) else [meta["data"]]
+            if args.data and [str(d) for d in args.data] != recorded_from:
+                raise ValueError(f"{frames_path}: decoded from {', '.join(recorded_from)}, not "
+                                 f"--data {' '.join(args.data)}")  # fmt: skip
         elif not args.data:
             raise ValueError("--data is required unless --frames names an existing file")
         else:

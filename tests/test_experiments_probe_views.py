@@ -142,6 +142,8 @@ def test_a_frame_file_stands_in_for_the_dataset(data, tmp_path, capsys):
                              "--steps", "3"]) == 2  # fmt: skip
     err = capsys.readouterr().err
     assert "every 8" in err and "asked for 4" in err and err.count("\n") == 1
+    assert probe_views.main(["--data", str(tmp_path), "--frames", str(frames), *common]) == 2
+    assert f"decoded from {data}, not --data {tmp_path}" in capsys.readouterr().err
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     assert probe_views.main(["--frames", str(bad), *common]) == 2
