@@ -237,8 +237,8 @@ def _load_split(args, expected: dict) -> tuple[dict, dict]:
     hx, hy, held_settings = load_frames(held, args.camera, args.every)
     frames = {"train_images": x, "train_targets": y, "held_images": hx, "held_targets": hy,
               "held_settings": np.array(held_settings)}  # fmt: skip
-    data = str(args.data[0]) if len(args.data) == 1 else [str(d) for d in args.data]
-    return frames, {**expected, "data": data, "train_episodes_used": len(train)}
+    return frames, {**expected, "data": [str(d) for d in args.data],
+                    "train_episodes_used": len(train)}  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -284,9 +284,8 @@ def main(argv=None) -> int:
     try:
         if frames_path is not None and frames_path.exists():
             frames, meta = read_frames(frames_path, expected)
-            recorded_from = meta["data"] if isinstance(meta["data"], list) else [meta["data"]]
-            if args.data and [str(d) for d in args.data] != recorded_from:
-                raise ValueError(f"{frames_path}: decoded from {', '.join(recorded_from)}, not "
+            if args.data and [str(d) for d in args.data] != meta["data"]:
+                raise ValueError(f"{frames_path}: decoded from {', '.join(meta['data'])}, not "
                                  f"--data {' '.join(args.data)}")  # fmt: skip
         elif not args.data:
             raise ValueError("--data is required unless --frames names an existing file")
@@ -315,8 +314,9 @@ def main(argv=None) -> int:
         print(f"probe_views: {e}", file=sys.stderr)
         return 2
     baseline = y.mean(0)
+    data = meta["data"][0] if len(meta["data"]) == 1 else meta["data"]  # as given
     result = {
-        "data": meta["data"],
+        "data": data,
         "camera": args.camera,
         "recorded": recorded,
         "size": size,
@@ -351,10 +351,10 @@ def main(argv=None) -> int:
     if args.save_encoder:
         from panovla_jax.models import encoder_checkpoint
 
-        meta = {"kind": "siglip", "variant": args.variant, "image_size": size,
-                "camera": args.camera, "data": meta["data"], "steps": args.steps,
-                "heldout": result["heldout"]}  # fmt: skip
-        encoder_checkpoint.save(args.save_encoder, encoder, meta)
+        saved = {"kind": "siglip", "variant": args.variant, "image_size": size,
+                 "camera": args.camera, "data": data, "steps": args.steps,
+                 "heldout": result["heldout"]}  # fmt: skip
+        encoder_checkpoint.save(args.save_encoder, encoder, saved)
         print(f"wrote the encoder to {args.save_encoder}")
     return 0
 
