@@ -203,6 +203,7 @@ def import_lerobot(
     shard_size: int = 1000,
     image_format: str = "jpeg",
     jpeg_quality: int = 95,
+    jpeg_chroma: str | None = None,  # records.JPEG_CHROMAS; None: the writer's choice
     progress: bool = True,
 ) -> list[int]:
     """Convert a LeRobot dataset (v3.0 or v2.1) at ``src`` into our shards at ``dst``.
@@ -223,6 +224,7 @@ def import_lerobot(
             shard_size=shard_size,
             image_format=image_format,
             jpeg_quality=jpeg_quality,
+            jpeg_chroma=jpeg_chroma,
             append=append,
         ) as w:
             for ep in tqdm(chosen, desc="import lerobot", disable=not progress):

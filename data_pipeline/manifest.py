@@ -44,7 +44,17 @@ def shard_names(number: int) -> tuple[str, str]:
     return f"shard-{number:05d}.array_record", f"shard-{number:05d}.lowdim.npz"
 
 
-def new_manifest(image_format: str, jpeg_quality: int) -> dict:
+# The chroma sampling of a manifest without "jpeg_chroma": every dataset written before the
+# writer took the option used libjpeg's default.
+LEGACY_JPEG_CHROMA = "420"
+
+
+def jpeg_chroma(manifest: dict) -> str:
+    """The JPEG chroma sampling a dataset's frames were stored with (records.JPEG_CHROMAS)."""
+    return manifest.get("jpeg_chroma", LEGACY_JPEG_CHROMA)
+
+
+def new_manifest(image_format: str, jpeg_quality: int, jpeg_chroma: str = "444") -> dict:
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -52,6 +62,7 @@ def new_manifest(image_format: str, jpeg_quality: int) -> dict:
         "features": None,  # fixed by the first episode
         "image_format": image_format,
         "jpeg_quality": int(jpeg_quality),
+        "jpeg_chroma": jpeg_chroma,
         "num_episodes": 0,
         "num_frames": 0,
         "shards": [],  # [{"file", "lowdim", "num_records"}]

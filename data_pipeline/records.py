@@ -24,17 +24,34 @@ from panovla_jax import embodiment
 MAGIC = b"PVF1"
 _HEADER = struct.Struct("<4sI")
 IMAGE_FORMATS = ("jpeg", "png")
+# JPEG chroma sampling: "444" keeps colour at full resolution; "420" (libjpeg's default) halves
+# it both ways, which erases the colour of a target a few pixels wide -- Move Pen's blue pen
+# kept its colour in none of 136 front views near the stop at 28^2, 14% at 56^2
+# (experiments/RESULTS.md, 2026-12-24). Datasets written before the option are "420".
+JPEG_CHROMAS = ("444", "420")
+_SAMPLING = {
+    "444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+    "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420,
+}
 
 
 class RecordError(ValueError):
     """A record's bytes do not decode: bad magic, checksum or payload."""
 
 
-def encode_image(rgb: np.ndarray, image_format: str, jpeg_quality: int = 95) -> bytes:
-    """Encode one [h, w, 3] uint8 RGB image as JPEG or PNG bytes."""
+def encode_image(
+    rgb: np.ndarray, image_format: str, jpeg_quality: int = 95, jpeg_chroma: str = "444"
+) -> bytes:
+    """Encode one [h, w, 3] uint8 RGB image as JPEG (``jpeg_chroma`` sampling, see
+    ``JPEG_CHROMAS``) or PNG bytes."""
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     if image_format == "jpeg":
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if jpeg_chroma not in _SAMPLING:
+            raise ValueError(f"jpeg_chroma must be one of {JPEG_CHROMAS}, got {jpeg_chroma!r}")
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+        ok, buf = cv2.imencode(
+            ".jpg", bgr, params + [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, _SAMPLING[jpeg_chroma]]
+        )
     elif image_format == "png":
         ok, buf = cv2.imencode(".png", bgr)
     else:
@@ -49,12 +66,15 @@ _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_RE
 _REDUCED[8] = cv2.IMREAD_REDUCED_COLOR_8
 
 
-def roundtrip_image(rgb: np.ndarray, image_format: str, jpeg_quality: int = 95) -> np.ndarray:
+def roundtrip_image(
+    rgb: np.ndarray, image_format: str, jpeg_quality: int = 95, jpeg_chroma: str = "444"
+) -> np.ndarray:
     """[h, w, 3] uint8 RGB → the same image as a dataset recorded in ``image_format`` would
-    read it back: JPEG's artifacts at ``jpeg_quality``; PNG is lossless, so the image itself."""
+    read it back: JPEG's artifacts at ``jpeg_quality`` and ``jpeg_chroma``; PNG is lossless, so
+    the image itself."""
     if image_format == "png":
         return rgb
-    return decode_image(encode_image(rgb, image_format, jpeg_quality))
+    return decode_image(encode_image(rgb, image_format, jpeg_quality, jpeg_chroma))
 
 
 def decode_image(data: bytes, reduce: int = 1) -> np.ndarray:

@@ -30,7 +30,7 @@ from array_record.python.array_record_module import ArrayRecordWriter
 
 from data_pipeline import manifest as mf
 from data_pipeline.reader import Dataset
-from data_pipeline.records import IMAGE_FORMATS, encode_frame, encode_image
+from data_pipeline.records import IMAGE_FORMATS, JPEG_CHROMAS, encode_frame, encode_image
 from data_pipeline.schema import Episode
 
 # One record per chunk: a frame is read alone, and its JPEG bytes gain nothing from compression.
@@ -49,6 +49,8 @@ class DatasetWriter:
         shard_size: int = 1000,  # frames (records) per shard
         image_format: str = "jpeg",  # "jpeg" or "png" (lossless)
         jpeg_quality: int = 95,  # 1..100, for image_format="jpeg"
+        # records.JPEG_CHROMAS; None: "444" for a new dataset, an appended one's own
+        jpeg_chroma: str | None = None,
         append: bool = False,  # add to an existing dataset instead of creating one
         durable: bool = True,  # commit (shard + manifest) after every finished episode
     ):
@@ -58,6 +60,8 @@ class DatasetWriter:
             raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
         if not 1 <= jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
+        if jpeg_chroma is not None and jpeg_chroma not in JPEG_CHROMAS:
+            raise ValueError(f"jpeg_chroma must be one of {JPEG_CHROMAS}, got {jpeg_chroma!r}")
         self.root = Path(root)
         self._shard_size = shard_size
         manifest_path = self.root / mf.MANIFEST_NAME
@@ -74,7 +78,14 @@ class DatasetWriter:
                     f"{self.root} stores images as {self._manifest['image_format']!r}; "
                     f"appending with image_format={image_format!r} would mix encodings"
                 )
+            stored_chroma = mf.jpeg_chroma(self._manifest)
+            if image_format == "jpeg" and jpeg_chroma not in (None, stored_chroma):
+                raise ValueError(
+                    f"{self.root} stores JPEG chroma {stored_chroma}; appending with "
+                    f"jpeg_chroma={jpeg_chroma!r} would mix encodings"
+                )
             self._jpeg_quality = jpeg_quality
+            self._jpeg_chroma = stored_chroma
         else:
             if self.root.exists() and any(self.root.iterdir()):
                 shards = sorted(p.name for p in self.root.glob("shard-*"))
@@ -86,7 +97,8 @@ class DatasetWriter:
                     )
                 raise FileExistsError(f"{self.root} is not empty and holds no manifest")
             self.root.mkdir(parents=True, exist_ok=True)
-            self._manifest = mf.new_manifest(image_format, jpeg_quality)
+            self._jpeg_chroma = jpeg_chroma or "444"
+            self._manifest = mf.new_manifest(image_format, jpeg_quality, self._jpeg_chroma)
             self._jpeg_quality = jpeg_quality
         self._image_format = image_format
         self._durable = durable
@@ -194,7 +206,7 @@ class DatasetWriter:
 
     def _encode(self, ep: Episode, index: int) -> list[bytes]:
         cams = sorted(ep.images)
-        fmt, q = self._image_format, self._jpeg_quality
+        codec = self._image_format, self._jpeg_quality, self._jpeg_chroma
         out = []
         for t in range(ep.num_frames):
             out.append(
@@ -204,8 +216,8 @@ class DatasetWriter:
                     timestamp=ep.timestamp[t],
                     state=ep.state[t],
                     action=ep.action[t],
-                    images={c: encode_image(ep.images[c][t], fmt, q) for c in cams},
-                    pano=encode_image(ep.pano[t], fmt, q),
+                    images={c: encode_image(ep.images[c][t], *codec) for c in cams},
+                    pano=encode_image(ep.pano[t], *codec),
                     extras={k: v[t] for k, v in ep.extras.items()},
                 )
             )

@@ -36,7 +36,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from data_pipeline.records import IMAGE_FORMATS
+from data_pipeline.records import IMAGE_FORMATS, JPEG_CHROMAS
 from experiments import configs, policies
 from panovla_jax import embodiment
 from panovla_jax.policy import Policy
@@ -162,9 +162,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--num-steps", type=int, default=10, help="flow integration steps")
     p.add_argument("--raw-image-size", type=int, nargs=2, default=None, metavar=("H", "W"))
     p.add_argument("--raw-pano-height", type=int, default=None)
-    p.add_argument("--image-codec", default=None, metavar="FORMAT[:QUALITY]",
+    p.add_argument("--image-codec", default=None, metavar="FORMAT[:QUALITY[:CHROMA]]",
                    help="with --config: store raw images as FORMAT (jpeg, png) before the "
-                   "transforms, as a trained run does (e.g. jpeg:95)")  # fmt: skip
+                   "transforms, as a trained run does (e.g. jpeg:95; chroma 444 unless "
+                   "jpeg:95:420)")  # fmt: skip
     p.add_argument("--out", default=None, help="write the report as JSON here")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -180,16 +181,20 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def parse_image_codec(p: argparse.ArgumentParser, text: str) -> dict:
-    """FORMAT[:QUALITY] ("jpeg:95", "png") → {"image_format", "jpeg_quality"}, or a usage error."""
-    fmt, _, quality = text.partition(":")
+    """FORMAT[:QUALITY[:CHROMA]] ("jpeg:95", "jpeg:95:420", "png") → {"image_format",
+    "jpeg_quality", "jpeg_chroma"}, or a usage error."""
+    fmt, _, rest = text.partition(":")
+    quality, _, chroma = rest.partition(":")
+    chroma = chroma or "444"
     try:
         q = int(quality) if quality else 95
     except ValueError:
         q = -1
-    if not policies.known_image_codec(fmt, q):
-        p.error(f"--image-codec must be FORMAT[:QUALITY] with FORMAT one of "
-                f"{', '.join(IMAGE_FORMATS)} and QUALITY 1-100, got {text!r}")  # fmt: skip
-    return {"image_format": fmt, "jpeg_quality": q}
+    if not policies.known_image_codec(fmt, q, chroma):
+        p.error(f"--image-codec must be FORMAT[:QUALITY[:CHROMA]] with FORMAT one of "
+                f"{', '.join(IMAGE_FORMATS)}, QUALITY 1-100 and CHROMA one of "
+                f"{', '.join(JPEG_CHROMAS)}, got {text!r}")  # fmt: skip
+    return {"image_format": fmt, "jpeg_quality": q, "jpeg_chroma": chroma}
 
 
 def main(argv=None) -> int:

@@ -39,6 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from data_pipeline.manifest import DatasetError
+from data_pipeline.records import JPEG_CHROMAS
 from data_pipeline.replay import EXECUTED_ACTION_EXTRA, RESET_KEY_EXTRA
 from data_pipeline.schema import Episode
 from data_pipeline.transforms import PRIVILEGED_EXTRA
@@ -52,6 +53,7 @@ from sim.experts import (
     GRASP_DWELL,
     MAX_DETOUR,
     MAX_GRASP_DWELL,
+    MAX_INSET,
     MAX_STANDOFF,
     ActionNoise,
     ArmIK,
@@ -95,6 +97,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "max 0.08), so that the arm reaches from varied base poses",
     )  # fmt: skip
     p.add_argument(
+        "--inset", type=float, default=0.0, metavar="M",
+        help=f"stop with the target M metres inside the working arm's mount line, toward the "
+        f"robot's centreline (max {MAX_INSET:g}: between the arms), where the front camera sees it "
+        "past the arm rather than through it",
+    )  # fmt: skip
+    p.add_argument(
         "--grasp-dwell", type=int, default=GRASP_DWELL, metavar="N",
         help=f"control steps a top-down pick holds at the grasp pose before the gripper closes "
         f"(default {GRASP_DWELL}; max {MAX_GRASP_DWELL})",
@@ -120,6 +128,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--failures-out", default=None, help="dataset root for failed attempts")
     p.add_argument("--shard-size", type=int, default=1000, help="frames per shard")
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100")
+    p.add_argument(
+        "--jpeg-chroma", choices=JPEG_CHROMAS, default=None,
+        help="JPEG chroma sampling: 444 (a new dataset's default) keeps colour at full "
+        "resolution; 420 halves it, which erases the colour of a target a few pixels wide. "
+        "With --append: the dataset's own",
+    )  # fmt: skip
     p.add_argument("--append", action="store_true", help="add to existing datasets")
     args = p.parse_args(argv)
     if args.task not in TASKS:
@@ -137,6 +151,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--max-steps must be >= 1, got {args.max_steps}")
     if not 0.0 <= args.standoff <= MAX_STANDOFF:
         p.error(f"--standoff must be in [0, {MAX_STANDOFF}] m, got {args.standoff}")
+    if not 0.0 <= args.inset <= MAX_INSET:
+        p.error(f"--inset must be in [0, {MAX_INSET:g}] m, got {args.inset}")
     if not 0 <= args.grasp_dwell <= MAX_GRASP_DWELL:
         p.error(f"--grasp-dwell must be in [0, {MAX_GRASP_DWELL}] steps, got {args.grasp_dwell}")
     if not 0.0 <= args.detour <= MAX_DETOUR:
@@ -156,12 +172,15 @@ class Collector:
         pano_source: str = "direct", keep_fisheye: bool = False,
         noise: ActionNoise | None = None, standoff: float = 0.0, detour: float = 0.0,
         detour_labels: str = "goal", shift_target: float = 0.0, grasp_dwell: int = GRASP_DWELL,
+        inset: float = 0.0,
     ):  # fmt: skip
         self.task = get_task(task_name)
         self.noise = noise
         self.shift_target = shift_target
         self.env = MujocoEnv(task_name, max_steps=max_steps)
-        self.expert = make_expert(self.env, ArmIK(), standoff, detour, detour_labels, grasp_dwell)
+        self.expert = make_expert(
+            self.env, ArmIK(), standoff, detour, detour_labels, grasp_dwell, inset
+        )
         self.cameras = Cameras(
             self.env.model, self.env.sim.geom_class, image_size, pano_height,
             pano_source=pano_source, keep_fisheye=keep_fisheye,
@@ -252,6 +271,7 @@ def main(argv=None) -> int:
         detour_labels=args.detour_labels,
         shift_target=args.shift_target,
         grasp_dwell=args.grasp_dwell,
+        inset=args.inset,
     )
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)
@@ -260,7 +280,10 @@ def main(argv=None) -> int:
     frames = 0
     sim_time = render_time = 0.0
     writer_opts = dict(
-        shard_size=args.shard_size, jpeg_quality=args.jpeg_quality, append=args.append
+        shard_size=args.shard_size,
+        jpeg_quality=args.jpeg_quality,
+        jpeg_chroma=args.jpeg_chroma,
+        append=args.append,
     )
     with contextlib.ExitStack() as stack:
         try:

@@ -7,7 +7,8 @@ A run directory (``runs/<name>``; ``experiments.train`` and ``experiments.import
   <run>/checkpoints/<step>/...   Orbax params, opt_state, meta (``training.checkpoint``)
   <run>/assets/norm_stats.json   what inference needs beside the weights: the norm stats
   <run>/assets/tokenizer.model   and the SentencePiece prompt tokenizer
-  <run>/assets/image_codec.json  how the training images were stored (image_format, jpeg_quality)
+  <run>/assets/image_codec.json  how the training images were stored (image_format, jpeg_quality,
+                                 jpeg_chroma)
 
 Norm stats resolve from an explicit file, else the checkpoint's meta, else the run's
 ``assets/norm_stats.json``, else the config's ``data.norm_stats`` / ``<dataset>/norm_stats.json``;
@@ -45,8 +46,15 @@ import jax
 import numpy as np
 
 from data_pipeline.loader import TOKENIZER_NAME
-from data_pipeline.manifest import MANIFEST_NAME, NORM_STATS_NAME, DatasetError, read_manifest
-from data_pipeline.records import IMAGE_FORMATS, roundtrip_image
+from data_pipeline.manifest import (
+    LEGACY_JPEG_CHROMA,
+    MANIFEST_NAME,
+    NORM_STATS_NAME,
+    DatasetError,
+    jpeg_chroma,
+    read_manifest,
+)
+from data_pipeline.records import IMAGE_FORMATS, JPEG_CHROMAS, roundtrip_image
 from data_pipeline.transforms import (
     InputTransform,
     NormStats,
@@ -70,7 +78,9 @@ from panovla_jax.training.config import TrainConfig
 
 CHECKPOINTS = "checkpoints"  # Orbax step directories of the run
 ASSETS = "assets"  # beside the checkpoints: what inference needs besides the weights
-IMAGE_CODEC_NAME = "image_codec.json"  # in ASSETS: {"image_format", "jpeg_quality"}
+# in ASSETS: {"image_format", "jpeg_quality", "jpeg_chroma"} (no chroma: written before it
+# existed, when every dataset was "420")
+IMAGE_CODEC_NAME = "image_codec.json"
 IMPORT_FILE = "import.json"  # provenance of an imported (π0.5) run
 
 
@@ -96,7 +106,7 @@ def write_assets(
     image_codec: dict | None = None,
 ) -> Path:
     """``<run>/assets``: the norm stats, (when the file exists) a copy of the tokenizer and
-    (when given) the training images' codec ({"image_format", "jpeg_quality"})."""
+    (when given) the training images' codec ({"image_format", "jpeg_quality", "jpeg_chroma"})."""
     assets = Path(run_dir) / ASSETS
     assets.mkdir(parents=True, exist_ok=True)
     stats_json = {k: v.to_json() for k, v in norm_stats.items()}
@@ -109,20 +119,25 @@ def write_assets(
 
 
 def dataset_image_codec(cfg: TrainConfig) -> dict | None:
-    """How ``cfg.data.dataset`` stores its frames, {"image_format", "jpeg_quality"}; None for
-    the synthetic set or a dataset root that is not there."""
+    """How ``cfg.data.dataset`` stores its frames, {"image_format", "jpeg_quality",
+    "jpeg_chroma"}; None for the synthetic set or a dataset root that is not there."""
     if cfg.data.source != "dataset" or not cfg.data.dataset:
         return None
     try:
         manifest = read_manifest(cfg.data.dataset)
     except DatasetError:
         return None
-    return {k: manifest[k] for k in ("image_format", "jpeg_quality")}
+    return {
+        "image_format": manifest["image_format"],
+        "jpeg_quality": manifest["jpeg_quality"],
+        "jpeg_chroma": jpeg_chroma(manifest),
+    }
 
 
-def known_image_codec(fmt, quality: int) -> bool:
-    """Whether (image_format, jpeg_quality) is a codec the dataset writer stores frames in."""
-    return fmt in IMAGE_FORMATS and 1 <= quality <= 100
+def known_image_codec(fmt, quality: int, chroma: str = "444") -> bool:
+    """Whether (image_format, jpeg_quality, jpeg_chroma) is a codec the dataset writer stores
+    frames in."""
+    return fmt in IMAGE_FORMATS and 1 <= quality <= 100 and chroma in JPEG_CHROMAS
 
 
 def resolve_image_codec(cfg: TrainConfig, run_dir: Path) -> tuple[dict | None, str]:
@@ -132,11 +147,15 @@ def resolve_image_codec(cfg: TrainConfig, run_dir: Path) -> tuple[dict | None, s
         try:
             codec = json.loads(path.read_text())
             fmt, quality = codec["image_format"], int(codec["jpeg_quality"])
-        except (ValueError, KeyError, TypeError) as e:
+            chroma = codec.get("jpeg_chroma", LEGACY_JPEG_CHROMA)
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
             raise PolicyError(f"{path}: not an image codec ({e})") from None
-        if not known_image_codec(fmt, quality):
-            raise PolicyError(f"{path}: image_format {fmt!r}, jpeg_quality {quality} unknown")
-        return {"image_format": fmt, "jpeg_quality": quality}, str(path)
+        if not known_image_codec(fmt, quality, chroma):
+            raise PolicyError(
+                f"{path}: image_format {fmt!r}, jpeg_quality {quality}, jpeg_chroma {chroma!r} "
+                "unknown"
+            )
+        return {"image_format": fmt, "jpeg_quality": quality, "jpeg_chroma": chroma}, str(path)
     codec = dataset_image_codec(cfg)
     if codec is not None:
         return codec, str(Path(cfg.data.dataset) / MANIFEST_NAME)
@@ -260,6 +279,7 @@ class ServingInputTransform:
             np.ascontiguousarray(image, np.uint8),
             self.image_codec["image_format"],
             self.image_codec["jpeg_quality"],
+            self.image_codec.get("jpeg_chroma", LEGACY_JPEG_CHROMA),
         )
 
     def __call__(self, raw: dict) -> dict:

@@ -55,6 +55,9 @@ DETOUR_LABELS = ("goal", "executed")
 # and the most an expert may be given (2 s).
 GRASP_DWELL = 3
 MAX_GRASP_DWELL = 50
+# The largest inset (m): the target may sit this far inside its arm's mount line, toward the
+# robot's centreline (0.15 m: halfway between the arms).
+MAX_INSET = min(abs(y) for y in ARM_MOUNT_Y.values())
 # Per-step cap of an arm joint target change: the embodiment's joint speed limit.
 MAX_JOINT_STEP = embodiment.PIPER_JOINT_VELOCITY_LIMIT * DT
 
@@ -243,6 +246,7 @@ class Expert(abc.ABC):
     def __init__(
         self, env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0,
         detour: float = 0.0, detour_labels: str = "goal", grasp_dwell: int = GRASP_DWELL,
+        inset: float = 0.0,
     ):  # fmt: skip
         if not 0.0 <= standoff <= MAX_STANDOFF:
             raise ValueError(f"standoff must be in [0, {MAX_STANDOFF}] m, got {standoff}")
@@ -256,6 +260,8 @@ class Expert(abc.ABC):
             raise ValueError(
                 f"grasp_dwell must be an int in [0, {MAX_GRASP_DWELL}] steps, got {grasp_dwell!r}"
             )
+        if not 0.0 <= inset <= MAX_INSET:
+            raise ValueError(f"inset must be in [0, {MAX_INSET:g}] m, got {inset}")
         self.env = env
         self.ik = ik or ArmIK()
         # Steps at the grasp pose before the close. A cloned policy whose descent lags its
@@ -264,6 +270,8 @@ class Expert(abc.ABC):
         # m: each pick/place drive goal is moved by up to this, forward and sideways in the
         # base frame (uniform), so that the arm reaches from varied base poses (see stop_for).
         self.standoff = float(standoff)
+        # m: each stop puts the target this far inside its arm's mount line (see stop_for).
+        self.inset = float(inset)
         # m: each drive first settles on a decoy goal up to this far from its goal (see drive).
         self.detour = float(detour)
         self.detour_labels = detour_labels
@@ -481,11 +489,15 @@ class Expert(abc.ABC):
 
     # ---- helpers ---------------------------------------------------------------------------
     @staticmethod
-    def base_goal_for(target_xy, yaw: float, arm: str, reach_x: float = REACH_X) -> np.ndarray:
+    def base_goal_for(
+        target_xy, yaw: float, arm: str, reach_x: float = REACH_X, inset: float = 0.0
+    ) -> np.ndarray:
         """Base pose (x, y, yaw) that puts ``target_xy`` at (reach_x, arm mount y) in the base
-        frame, i.e. straight in front of ``arm``."""
+        frame, i.e. straight in front of ``arm``, or ``inset`` m from there toward the
+        robot's centreline."""
         c, s = np.cos(yaw), np.sin(yaw)
-        off = np.array([reach_x, ARM_MOUNT_Y[arm]])
+        mount_y = ARM_MOUNT_Y[arm]
+        off = np.array([reach_x, mount_y - np.sign(mount_y) * inset])
         return np.array(
             [
                 target_xy[0] - (c * off[0] - s * off[1]),
@@ -503,8 +515,13 @@ class Expert(abc.ABC):
         0.002-0.011 rad over 60 Move Pen episodes), so a cloned policy whose base stops 2-5 cm
         off has never seen the arm make up for it. The arm's IK aims at the target from
         wherever the base stopped, so the offset shows that correction.
+
+        With an ``inset`` the target sits between the arms rather than in front of the arm's
+        mount: there the front camera looks at it past the arms, where straight in front of
+        the mount the arm's own upright link hides it (experiments/RESULTS.md: no pen pixels
+        in 33% of Move Pen's front views within 0.8 m of the stop).
         """
-        goal = self.base_goal_for(target_xy, yaw, arm)
+        goal = self.base_goal_for(target_xy, yaw, arm, inset=self.inset)
         if self.standoff > 0:
             forward, side = self._rng.uniform(-self.standoff, self.standoff, 2)
             c, s = np.cos(yaw), np.sin(yaw)
@@ -702,9 +719,10 @@ EXPERTS: dict[str, type[Expert]] = {
 
 def make_expert(
     env: MujocoEnv, ik: ArmIK | None = None, standoff: float = 0.0, detour: float = 0.0,
-    detour_labels: str = "goal", grasp_dwell: int = GRASP_DWELL,
+    detour_labels: str = "goal", grasp_dwell: int = GRASP_DWELL, inset: float = 0.0,
 ) -> Expert:  # fmt: skip
-    """The scripted expert of the env's task (``standoff``: see :meth:`Expert.stop_for`;
+    """The scripted expert of the env's task (``standoff``, ``inset``: see
+    :meth:`Expert.stop_for`;
     ``detour``, ``detour_labels``: see :meth:`Expert.drive`; ``grasp_dwell``: control steps a
     top-down pick holds at the grasp pose before closing)."""
     try:
@@ -713,7 +731,7 @@ def make_expert(
         raise KeyError(
             f"no expert for task {env.task.name!r}; experts exist for: {', '.join(EXPERTS)}"
         ) from None
-    return cls(env, ik, standoff, detour, detour_labels, grasp_dwell)
+    return cls(env, ik, standoff, detour, detour_labels, grasp_dwell, inset)
 
 
 def run_episode(

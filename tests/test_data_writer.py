@@ -75,6 +75,45 @@ def test_png_is_lossless_and_manifest_describes_the_dataset(tmp_path):
     assert entry["stage_frames"] == list(ep.stage_frames)
 
 
+def _is_blue(img):
+    rgb = img.astype(int)
+    return (rgb[..., 2] > rgb[..., 0] + 40) & (rgb[..., 2] > rgb[..., 1] + 40)
+
+
+def test_jpeg_keeps_a_thin_targets_colour_and_an_append_keeps_the_datasets_chroma(tmp_path):
+    # A blue line one pixel wide on brown, as Move Pen's pen looks in a 28^2 front view:
+    # 4:4:4 chroma (the default) keeps it blue; 4:2:0, what datasets used before, does not.
+    (ep,) = _episodes(1, image_size=(28, 28))
+    ep.images["front"][:] = (120, 80, 50)
+    ep.images["front"][:, 10:20, 13] = (30, 40, 200)
+    line = np.zeros((28, 28), bool)
+    line[10:20, 13] = True
+    for chroma, kept in (("444", True), ("420", False)):
+        root = tmp_path / chroma
+        with DatasetWriter(root, jpeg_chroma=None if chroma == "444" else chroma) as w:
+            w.add_episode(ep)
+        assert json.loads((root / MANIFEST_NAME).read_text())["jpeg_chroma"] == chroma
+        front = Dataset(root).episode(0).images["front"]
+        assert _is_blue(front[0])[line].all() == kept, chroma
+        assert not _is_blue(front[0])[~line].any()
+        # an append keeps the dataset's own sampling; asking for another is refused by name
+        with DatasetWriter(root, append=True) as w:
+            w.add_episode(ep)
+        assert np.array_equal(Dataset(root).episode(1).images["front"], front)
+        other = "420" if chroma == "444" else "444"
+        with pytest.raises(ValueError, match=f"stores JPEG chroma {chroma}"):
+            DatasetWriter(root, append=True, jpeg_chroma=other)
+    # a manifest from before the option was written with 4:2:0 and appends as such
+    m = json.loads((tmp_path / "420" / MANIFEST_NAME).read_text())
+    del m["jpeg_chroma"]
+    (tmp_path / "420" / MANIFEST_NAME).write_text(json.dumps(m))
+    with DatasetWriter(tmp_path / "420", append=True) as w:
+        w.add_episode(ep)
+    assert not _is_blue(Dataset(tmp_path / "420").episode(2).images["front"][0])[line].all()
+    with pytest.raises(ValueError, match="jpeg_chroma must be one of"):
+        DatasetWriter(tmp_path / "x", jpeg_chroma="411")
+
+
 def test_append_adds_shards_and_episodes(tmp_path):
     root = tmp_path / "ds"
     a, b, c = _episodes(3, seed=1)

@@ -137,7 +137,8 @@ def test_a_bad_dataset_is_one_line_and_the_corrected_rerun_trains(
     assert checkpoint.steps_newest_first(run_dir / policies.CHECKPOINTS) == [2]
     # and the run keeps how its dataset stored the frames, which serving applies to raw images
     codec = json.loads((run_dir / policies.ASSETS / policies.IMAGE_CODEC_NAME).read_text())
-    assert codec == {"image_format": "jpeg", "jpeg_quality": 95}  # the writer's defaults
+    # the writer's defaults
+    assert codec == {"image_format": "jpeg", "jpeg_quality": 95, "jpeg_chroma": "444"}
 
 
 def test_the_readme_debug_run_serves(trained, tmp_path):

@@ -393,13 +393,15 @@ def test_a_run_serves_images_as_its_training_set_stored_them(tokenizer, tmp_path
     codec_file.parent.mkdir(exist_ok=True)
     codec_file.write_text('{"image_format": "jpeg", "jpeg_quality": 50}')
     coded = policies.load_policy(str(run))
-    assert coded.metadata["image_codec"] == {"image_format": "jpeg", "jpeg_quality": 50}
+    # a codec file without a chroma sampling was written when every dataset was 4:2:0
+    legacy = {"image_format": "jpeg", "jpeg_quality": 50, "jpeg_chroma": "420"}
+    assert coded.metadata["image_codec"] == legacy
     assert coded.metadata["image_codec_source"] == str(codec_file)
     obs = support.raw_observation(0)
     stored = {
         **obs,
-        "images": {c: roundtrip_image(v, "jpeg", 50) for c, v in obs["images"].items()},
-        "pano": roundtrip_image(obs["pano"], "jpeg", 50),
+        "images": {c: roundtrip_image(v, "jpeg", 50, "420") for c, v in obs["images"].items()},
+        "pano": roundtrip_image(obs["pano"], "jpeg", 50, "420"),
     }
     got = coded._input_transform(obs)
     want = plain._input_transform(stored)
@@ -419,6 +421,16 @@ def test_a_run_serves_images_as_its_training_set_stored_them(tokenizer, tmp_path
     assert offline.metadata["image_codec"] is None
     for c in obs["images"]:
         np.testing.assert_array_equal(offline._input_transform(obs)["images"][c], raw["images"][c])
+    codec_file.write_text('{"image_format": "jpeg", "jpeg_quality": 50, "jpeg_chroma": "444"}')
+    full = policies.load_policy(str(run))._input_transform(obs)
+    stored444 = {c: roundtrip_image(v, "jpeg", 50, "444") for c, v in obs["images"].items()}
+    want = plain._input_transform({**obs, "images": stored444})
+    for c in obs["images"]:
+        np.testing.assert_array_equal(full["images"][c], want["images"][c])
+        assert not np.array_equal(full["images"][c], got["images"][c])  # 4:4:4 is not 4:2:0
+    codec_file.write_text('{"image_format": "jpeg", "jpeg_quality": 50, "jpeg_chroma": "411"}')
+    with pytest.raises(policies.PolicyError, match=r"jpeg_chroma '411' unknown"):
+        policies.load_policy(str(run))
     codec_file.write_text('{"image_format": "webp", "jpeg_quality": 95}')
     with pytest.raises(policies.PolicyError, match=r"image_codec.json: image_format 'webp'"):
         policies.load_policy(str(run))

@@ -189,18 +189,21 @@ def test_bench_serving_reports_latencies(run_dir, local_policy, tmp_path):
 
 def test_bench_serving_image_codec_option(capsys):
     args = bench_serving.parse_args(["--config", "debug", "--image-codec", "jpeg:90"])
-    assert args.image_codec == {"image_format": "jpeg", "jpeg_quality": 90}
+    assert args.image_codec == {"image_format": "jpeg", "jpeg_quality": 90, "jpeg_chroma": "444"}
+    old = bench_serving.parse_args(["--config", "debug", "--image-codec", "jpeg:95:420"])
+    assert old.image_codec["jpeg_chroma"] == "420"
     png = bench_serving.parse_args(["--config", "debug", "--image-codec", "png"]).image_codec
     assert png["image_format"] == "png"
     for bad in (["--config", "debug", "--image-codec", "jpeg:0"],
                 ["--config", "debug", "--image-codec", "webp"],
+                ["--config", "debug", "--image-codec", "jpeg:95:411"],
                 ["--checkpoint", "runs/x", "--image-codec", "jpeg:95"]):  # fmt: skip
         with pytest.raises(SystemExit) as e:
             bench_serving.parse_args(bad)
         assert e.value.code == 2
     assert "--image-codec" in capsys.readouterr().err
     # The fresh policy stores images as asked: a noise frame comes back changed by the codec.
-    codec = {"image_format": "jpeg", "jpeg_quality": 50}
+    codec = {"image_format": "jpeg", "jpeg_quality": 50, "jpeg_chroma": "444"}
     policy = policies.fresh_policy("debug", image_codec=codec)
     assert policy.metadata["image_codec"] == codec
     obs = bench_serving.raw_observation(

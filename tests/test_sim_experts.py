@@ -133,6 +133,9 @@ def test_collect_writes_annotated_episodes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         collect.main(args + ["--episodes", "1", "--out", str(out), "--grasp-dwell", "99"])
     assert "--grasp-dwell must be in [0, 50] steps, got 99" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        collect.main(args + ["--episodes", "1", "--out", str(out), "--inset", "0.2"])
+    assert "--inset must be in [0, 0.15] m, got 0.2" in capsys.readouterr().err
 
 
 def test_expert_sweep_reports_success_and_mode_usage():
@@ -177,6 +180,36 @@ def test_a_standoff_varies_where_the_arm_grasps_from_and_the_expert_still_succee
         run_episode(env, jittered, keys[0])
     with pytest.raises(ValueError, match="standoff"):
         make_expert(env, _ik(), standoff=MAX_STANDOFF + 0.01)
+
+
+def test_an_inset_stops_with_the_pen_between_the_arms_and_the_expert_still_succeeds():
+    """With an inset the base stops so that the pen lies that far inside the right arm's mount
+    line (where the front camera sees it past the arm), and the pick and place still succeed."""
+    from sim.experts import ARM_MOUNT_Y, MAX_INSET
+
+    env = MujocoEnv("move_pen")
+    pen = list(env.sim.index.body).index("pen")
+
+    def pen_y_at_close(inset, key, setting):
+        expert = make_expert(env, _ik(), inset=inset)
+        env.reset(key, setting)
+        expert.reset(None)
+        y = None
+        while not env.done:
+            env.step(expert.act())
+            if y is None and expert.grip[1] > 0.5:  # the right gripper's first close
+                y = float(env.privileged_state()[3 * pen + 1])
+        assert env.success, (inset, setting)
+        return y
+
+    for i, setting in enumerate(env.task.settings):
+        key = jax.random.key(320 + i)
+        plain, inset = pen_y_at_close(0.0, key, setting), pen_y_at_close(0.12, key, setting)
+        assert abs(plain - ARM_MOUNT_Y["right"]) < 0.03, setting
+        assert abs(inset - (ARM_MOUNT_Y["right"] + 0.12)) < 0.03, setting
+    for bad in (-0.01, MAX_INSET + 0.01):
+        with pytest.raises(ValueError, match="inset"):
+            make_expert(env, _ik(), inset=bad)
 
 
 def test_a_grasp_dwell_holds_the_grasp_pose_longer_before_the_close():

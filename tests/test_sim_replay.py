@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import Dataset
-from data_pipeline.manifest import read_manifest
+from data_pipeline.manifest import jpeg_chroma, read_manifest
 from data_pipeline.records import roundtrip_image
 from data_pipeline.replay import EXECUTED_ACTION_EXTRA, ReplayPolicy, reset_key_data
 from data_pipeline.stats import compute_norm_stats
@@ -127,7 +127,7 @@ def test_the_closed_loops_views_reach_a_policy_as_its_training_frames_did(
     # (what serving does, experiments.policies), it is that frame exactly.
     episodes, _ = move_pen_episodes
     manifest = read_manifest(move_pen_root)
-    codec = manifest["image_format"], manifest["jpeg_quality"]
+    codec = manifest["image_format"], manifest["jpeg_quality"], jpeg_chroma(manifest)
     # collect's and evaluate's ERP: stitched from the dual fisheye, as on the robot
     loop = TwinClosedLoop(
         "move_pen", num_envs=1, image_size=8, pano_height=8, pano_source="fisheye"
