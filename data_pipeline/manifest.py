@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from data_pipeline.records import DEFAULT_JPEG_CHROMA
 from data_pipeline.schema import Episode, EpisodeError
 from panovla_jax import embodiment
 
@@ -54,7 +55,9 @@ def jpeg_chroma(manifest: dict) -> str:
     return manifest.get("jpeg_chroma", LEGACY_JPEG_CHROMA)
 
 
-def new_manifest(image_format: str, jpeg_quality: int, jpeg_chroma: str = "444") -> dict:
+def new_manifest(
+    image_format: str, jpeg_quality: int, jpeg_chroma: str = DEFAULT_JPEG_CHROMA
+) -> dict:
     return {
         "format": FORMAT,
         "version": VERSION,

@@ -26,13 +26,14 @@ _HEADER = struct.Struct("<4sI")
 IMAGE_FORMATS = ("jpeg", "png")
 # JPEG chroma sampling: "444" keeps colour at full resolution; "420" (libjpeg's default) halves
 # it both ways, which erases the colour of a target a few pixels wide -- Move Pen's blue pen
-# kept its colour in none of 136 front views near the stop at 28^2, 14% at 56^2
+# lost its colour in all 205 front views near the stop at 28^2, 91% at 56^2
 # (experiments/RESULTS.md, 2026-12-24). Datasets written before the option are "420".
-JPEG_CHROMAS = ("444", "420")
 _SAMPLING = {
     "444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
     "420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420,
 }
+JPEG_CHROMAS = tuple(_SAMPLING)
+DEFAULT_JPEG_CHROMA = "444"
 
 
 class RecordError(ValueError):
@@ -40,7 +41,10 @@ class RecordError(ValueError):
 
 
 def encode_image(
-    rgb: np.ndarray, image_format: str, jpeg_quality: int = 95, jpeg_chroma: str = "444"
+    rgb: np.ndarray,
+    image_format: str,
+    jpeg_quality: int = 95,
+    jpeg_chroma: str = DEFAULT_JPEG_CHROMA,
 ) -> bytes:
     """Encode one [h, w, 3] uint8 RGB image as JPEG (``jpeg_chroma`` sampling, see
     ``JPEG_CHROMAS``) or PNG bytes."""
@@ -67,7 +71,10 @@ _REDUCED[8] = cv2.IMREAD_REDUCED_COLOR_8
 
 
 def roundtrip_image(
-    rgb: np.ndarray, image_format: str, jpeg_quality: int = 95, jpeg_chroma: str = "444"
+    rgb: np.ndarray,
+    image_format: str,
+    jpeg_quality: int = 95,
+    jpeg_chroma: str = DEFAULT_JPEG_CHROMA,
 ) -> np.ndarray:
     """[h, w, 3] uint8 RGB → the same image as a dataset recorded in ``image_format`` would
     read it back: JPEG's artifacts at ``jpeg_quality`` and ``jpeg_chroma``; PNG is lossless, so

@@ -30,7 +30,13 @@ from array_record.python.array_record_module import ArrayRecordWriter
 
 from data_pipeline import manifest as mf
 from data_pipeline.reader import Dataset
-from data_pipeline.records import IMAGE_FORMATS, JPEG_CHROMAS, encode_frame, encode_image
+from data_pipeline.records import (
+    DEFAULT_JPEG_CHROMA,
+    IMAGE_FORMATS,
+    JPEG_CHROMAS,
+    encode_frame,
+    encode_image,
+)
 from data_pipeline.schema import Episode
 
 # One record per chunk: a frame is read alone, and its JPEG bytes gain nothing from compression.
@@ -49,7 +55,7 @@ class DatasetWriter:
         shard_size: int = 1000,  # frames (records) per shard
         image_format: str = "jpeg",  # "jpeg" or "png" (lossless)
         jpeg_quality: int = 95,  # 1..100, for image_format="jpeg"
-        # records.JPEG_CHROMAS; None: "444" for a new dataset, an appended one's own
+        # records.JPEG_CHROMAS; None: the default (4:4:4) for a new dataset, an appended one's own
         jpeg_chroma: str | None = None,
         append: bool = False,  # add to an existing dataset instead of creating one
         durable: bool = True,  # commit (shard + manifest) after every finished episode
@@ -97,7 +103,7 @@ class DatasetWriter:
                     )
                 raise FileExistsError(f"{self.root} is not empty and holds no manifest")
             self.root.mkdir(parents=True, exist_ok=True)
-            self._jpeg_chroma = jpeg_chroma or "444"
+            self._jpeg_chroma = jpeg_chroma or DEFAULT_JPEG_CHROMA
             self._manifest = mf.new_manifest(image_format, jpeg_quality, self._jpeg_chroma)
             self._jpeg_quality = jpeg_quality
         self._image_format = image_format

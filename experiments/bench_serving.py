@@ -36,7 +36,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from data_pipeline.records import IMAGE_FORMATS, JPEG_CHROMAS
+from data_pipeline.records import DEFAULT_JPEG_CHROMA, IMAGE_FORMATS, JPEG_CHROMAS
 from experiments import configs, policies
 from panovla_jax import embodiment
 from panovla_jax.policy import Policy
@@ -185,7 +185,7 @@ def parse_image_codec(p: argparse.ArgumentParser, text: str) -> dict:
     "jpeg_quality", "jpeg_chroma"}, or a usage error."""
     fmt, _, rest = text.partition(":")
     quality, _, chroma = rest.partition(":")
-    chroma = chroma or "444"
+    chroma = chroma or DEFAULT_JPEG_CHROMA
     try:
         q = int(quality) if quality else 95
     except ValueError:

@@ -54,7 +54,12 @@ from data_pipeline.manifest import (
     jpeg_chroma,
     read_manifest,
 )
-from data_pipeline.records import IMAGE_FORMATS, JPEG_CHROMAS, roundtrip_image
+from data_pipeline.records import (
+    DEFAULT_JPEG_CHROMA,
+    IMAGE_FORMATS,
+    JPEG_CHROMAS,
+    roundtrip_image,
+)
 from data_pipeline.transforms import (
     InputTransform,
     NormStats,
@@ -134,7 +139,7 @@ def dataset_image_codec(cfg: TrainConfig) -> dict | None:
     }
 
 
-def known_image_codec(fmt, quality: int, chroma: str = "444") -> bool:
+def known_image_codec(fmt, quality: int, chroma: str = DEFAULT_JPEG_CHROMA) -> bool:
     """Whether (image_format, jpeg_quality, jpeg_chroma) is a codec the dataset writer stores
     frames in."""
     return fmt in IMAGE_FORMATS and 1 <= quality <= 100 and chroma in JPEG_CHROMAS

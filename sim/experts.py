@@ -517,9 +517,9 @@ class Expert(abc.ABC):
         wherever the base stopped, so the offset shows that correction.
 
         With an ``inset`` the target sits between the arms rather than in front of the arm's
-        mount: there the front camera looks at it past the arms, where straight in front of
-        the mount the arm's own upright link hides it (experiments/RESULTS.md: no pen pixels
-        in 33% of Move Pen's front views within 0.8 m of the stop).
+        mount, where the front camera looks at it past the arms: straight in front of the
+        mount the arm's own upright link hides Move Pen's pen in about 3% of the front views
+        within 0.8 m at 112^2, none with an inset of 0.12 (experiments/RESULTS.md).
         """
         goal = self.base_goal_for(target_xy, yaw, arm, inset=self.inset)
         if self.standoff > 0:
@@ -722,9 +722,8 @@ def make_expert(
     detour_labels: str = "goal", grasp_dwell: int = GRASP_DWELL, inset: float = 0.0,
 ) -> Expert:  # fmt: skip
     """The scripted expert of the env's task (``standoff``, ``inset``: see
-    :meth:`Expert.stop_for`;
-    ``detour``, ``detour_labels``: see :meth:`Expert.drive`; ``grasp_dwell``: control steps a
-    top-down pick holds at the grasp pose before closing)."""
+    :meth:`Expert.stop_for`; ``detour``, ``detour_labels``: see :meth:`Expert.drive`;
+    ``grasp_dwell``: control steps a top-down pick holds at the grasp pose before closing)."""
     try:
         cls = EXPERTS[env.task.name]
     except KeyError:
