@@ -6,7 +6,8 @@
 
 An image policy can only drive to the pen if its local views tell it where the pen is, to about
 the stop tolerance (a few centimetres). This trains, from scratch, the model's own image encoder
-(SigLIP ``variant`` at ``size``², every patch token kept, as the policy reads them) with one
+(SigLIP ``variant`` at ``size``², every patch token kept, as the policy reads them, or a
+keypoint encoder ``kp<K>x<C>d<D>``, its K tokens) with one
 linear head on the flattened tokens, to regress the task's tracked bodies' positions in the
 robot's current base frame (``privileged_state``: x forward, y left, metres) from one camera,
 on every ``every``-th frame before the grasp. The last ``heldout-episodes`` episodes of the
@@ -138,7 +139,12 @@ def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: fl
     import optax
     from flax import linen as nn
 
-    from panovla_jax.models import siglip
+    from panovla_jax.models import keypoint_encoder, siglip
+
+    def make_encoder():  # built inside the probe, so that its params sit under "img"
+        if keypoint_encoder.is_variant(variant):
+            return keypoint_encoder.Module(variant=variant, name="img")
+        return siglip.Module(variant=variant, remat=False, dtype_mm="float32", name="img")
 
     mean, std = targets.mean(0), targets.std(0) + 1e-6
     y_all = (targets - mean) / std
@@ -146,9 +152,7 @@ def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: fl
     class Probe(nn.Module):
         @nn.compact
         def __call__(self, x):  # [b, s, s, 3] → [b, d]
-            tokens, _ = siglip.Module(variant=variant, remat=False, dtype_mm="float32", name="img")(
-                x
-            )  # [b, n, width]
+            tokens, _ = make_encoder()(x)  # [b, n, width]
             return nn.Dense(targets.shape[1])(tokens.reshape(len(tokens), -1))
 
     model = Probe()
@@ -258,7 +262,11 @@ def main(argv=None) -> int:
     )  # fmt: skip
     p.add_argument("--task", default="move_pen", choices=sorted(TASK_BODIES))
     p.add_argument("--camera", default="front", choices=embodiment.LOCAL_CAMERAS)
-    p.add_argument("--variant", default="tiny/14", help="SigLIP variant (the CPU tier's tiny/14)")
+    p.add_argument(
+        "--variant", default="tiny/14",
+        help="the local-view encoder: SigLIP '<size>/<patch>' (the CPU tier's tiny/14) or a "
+        "keypoint encoder 'kp<K>x<C>d<D>' (e.g. kp16x32d3)",
+    )  # fmt: skip
     p.add_argument("--size", type=int, default=0, help="view side in px (0: as recorded)")
     p.add_argument("--heldout-episodes", type=int, default=30)
     p.add_argument("--every", type=int, default=4, help="every k-th frame before the grasp")
@@ -351,7 +359,8 @@ def main(argv=None) -> int:
     if args.save_encoder:
         from panovla_jax.models import encoder_checkpoint
 
-        saved = {"kind": "siglip", "variant": args.variant, "image_size": size,
+        kind = encoder_checkpoint.image_encoder_kind(args.variant)
+        saved = {"kind": kind, "variant": args.variant, "image_size": size,
                  "camera": args.camera, "data": data, "steps": args.steps,
                  "heldout": result["heldout"]}  # fmt: skip
         encoder_checkpoint.save(args.save_encoder, encoder, saved)

@@ -1,10 +1,12 @@
 """Saving and loading a pretrained encoder and laying it over a model's fresh params: the
 panorama encoder (`experiments.pretrain_pano`, what the `panovla` configs load frozen) and the
-local-view SigLIP (`experiments.probe_views --save-encoder`, `image_encoder=` in a config).
+local-view encoder, a SigLIP or a keypoint encoder (`experiments.probe_views --save-encoder`,
+`image_encoder=` in a config).
 
 Layout of an encoder directory:
   <dir>/params         Orbax PyTree checkpoint of the encoder's params tree
-  <dir>/encoder.json   variant, input size, pretraining metrics (SigLIP ones: "kind": "siglip")
+  <dir>/encoder.json   variant, input size, pretraining metrics (local-view ones: "kind" "siglip" or
+                       "keypoints")
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import flax.traverse_util
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from panovla_jax.models import keypoint_encoder
 
 META_FILE = "encoder.json"
 
@@ -80,14 +84,22 @@ def overlay_pano(model_params: dict, directory: str | os.PathLike, variant: str)
     return out
 
 
+def image_encoder_kind(variant: str) -> str:
+    """The ``kind`` an encoder.json of a local-view encoder of ``variant`` records."""
+    return "keypoints" if keypoint_encoder.is_variant(variant) else "siglip"
+
+
 def overlay_image(model_params: dict, directory: str | os.PathLike, variant: str) -> dict:
-    """Replace the local-view SigLIP (model_params["PaliGemma"]["img"]) by a pretrained one,
-    all but its head: the head projects to this model's VLM width and stays fresh."""
+    """Replace the local-view encoder (model_params["PaliGemma"]["img"], a SigLIP or a keypoint
+    encoder) by a pretrained one, all but its head: the head projects to this model's VLM width
+    and stays fresh."""
     enc, meta = load(directory)
-    if meta.get("kind") != "siglip" or meta.get("variant") != variant:
+    kind = image_encoder_kind(variant)
+    if meta.get("kind") != kind or meta.get("variant") != variant:
         raise ValueError(
             f"{directory}: a {meta.get('kind', 'pano')!r} encoder of variant "
-            f"{meta.get('variant')!r}, but the model's local views use SigLIP {variant!r}"
+            f"{meta.get('variant')!r}, but the model's local views use "
+            f"{'SigLIP' if kind == 'siglip' else 'a keypoint encoder'} {variant!r}"
         )
     img = model_params["PaliGemma"]["img"]
     out = dict(model_params)

@@ -19,7 +19,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from panovla_jax.models import gemma, siglip
+from panovla_jax.models import gemma, keypoint_encoder, siglip
 from panovla_jax.models.panovla import ModelConfig
 
 
@@ -40,6 +40,26 @@ class FlopCount:
     tokens: dict  # tokens per block: prefix, pano, action
 
 
+def _image_encoder_forward(cfg: ModelConfig, vlm_width: int) -> tuple[float, int]:
+    """(forward FLOPs of one local view through the image encoder and its head, its tokens)."""
+    h, w = cfg.image_size
+    if keypoint_encoder.is_variant(cfg.siglip_variant):
+        k, c, depth = keypoint_encoder.decode_variant(cfg.siglip_variant)
+        hidden = keypoint_encoder.Module.hidden
+        convs = 9 * (3 + 2) * c + (depth - 1) * 9 * c * c + c * k  # MACs per pixel
+        soft_argmax = 3 * k  # the coordinates and the log-sum-exp per pixel
+        tokens = k * (3 * hidden + hidden * vlm_width)
+        return 2.0 * (h * w * (convs + soft_argmax) + tokens), k
+    vit = siglip.decode_variant(cfg.siglip_variant)
+    patch = vit.patch_size
+    img_tokens = (h // patch) * (w // patch)
+    vit_layer = 4 * vit.width * vit.width + 2 * vit.width * vit.mlp_dim
+    vit_params = vit.depth * vit_layer + patch * patch * 3 * vit.width
+    vit_params += vit.width * vlm_width  # head into the VLM width
+    fwd = 2 * vit_params * img_tokens + vit.depth * 4 * img_tokens**2 * vit.width
+    return float(fwd), img_tokens
+
+
 def count(
     cfg: ModelConfig,
     *,
@@ -51,24 +71,16 @@ def count(
     """Per-sample FLOPs of `cfg`. `pano_encoder_forward` comes from XLA's cost analysis of the
     encoder (convolutions are not counted here)."""
     experts = cfg.expert_configs()
-    vit = siglip.decode_variant(cfg.siglip_variant)
-    patch = vit.patch_size
-    img_tokens = (cfg.image_size[0] // patch) * (cfg.image_size[1] // patch)
     if num_images is None:
         num_images = cfg.num_prefix_images
     prompt = cfg.max_token_len if prompt_tokens is None else prompt_tokens
+    per_image, img_tokens = _image_encoder_forward(cfg, experts[0].width)
+    siglip_fwd = num_images * per_image
+    if cfg.pano_features == "siglip":  # the local-view encoder also encodes the ERP's halves
+        siglip_fwd += 2 * per_image
     t_prefix = num_images * img_tokens + prompt + int(cfg.state_token)
     t_pano = cfg.num_pano_tokens if cfg.uses_pano_expert else 0
     t_act = cfg.action_horizon
-
-    vit_layer = 4 * vit.width * vit.width + 2 * vit.width * vit.mlp_dim
-    vit_params = vit.depth * vit_layer + patch * patch * 3 * vit.width
-    vit_params += vit.width * experts[0].width  # head into the VLM width
-    siglip_fwd = num_images * (
-        2 * vit_params * img_tokens + vit.depth * 4 * img_tokens**2 * vit.width
-    )
-    if cfg.pano_features == "siglip":  # SigLIP also encodes the ERP's two halves
-        siglip_fwd += 2 * (2 * vit_params * img_tokens + vit.depth * 4 * img_tokens**2 * vit.width)
 
     depth = experts[0].depth
     heads_dim = experts[0].num_heads * experts[0].head_dim

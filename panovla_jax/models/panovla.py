@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from panovla_jax import embodiment, spherical
-from panovla_jax.models import gemma, pano_encoder, siglip
+from panovla_jax.models import gemma, keypoint_encoder, pano_encoder, siglip
 from panovla_jax.models.observation import Observation, fake_observation
 
 # The paper's five methods as presets of two orthogonal choices, which the model and the FLOP
@@ -64,7 +64,9 @@ class ModelConfig:
     vlm_variant: str = "gemma_2b"  # gemma.VARIANTS name of the VLM expert
     action_expert_variant: str = "gemma_300m"  # gemma.VARIANTS name of the action expert
     pano_expert_variant: str = "pano_100m"  # gemma.VARIANTS name of the panorama expert
-    siglip_variant: str = "So400m/14"  # siglip variant for the local views
+    # The local views' encoder: a SigLIP "<size>/<patch>", or a keypoint encoder "kp<K>x<C>d<D>"
+    # (models.keypoint_encoder: convolutions and a spatial soft-argmax, K tokens per view)
+    siglip_variant: str = "So400m/14"
     pano_encoder_variant: str = "base"  # pano_encoder variant (pano_features "ours" only)
     vocab_size: int = gemma.PALIGEMMA_VOCAB_SIZE  # token vocabulary of the VLM embedder
     action_dim: int = 32  # padded action/state width, as in the public π0.5
@@ -284,12 +286,15 @@ class PaliGemma(nn.Module):
             attn_impl=cfg.attn_impl,
             scan_unroll=experts[0].depth if self.unroll_layers else 1,
         )
-        self.img = siglip.Module(
-            variant=cfg.siglip_variant,
-            num_classes=experts[0].width,
-            dtype_mm=cfg.dtype,
-            attn_impl=cfg.vision_attn_impl,
-        )
+        if keypoint_encoder.is_variant(cfg.siglip_variant):
+            self.img = keypoint_encoder.Module(variant=cfg.siglip_variant, width=experts[0].width)
+        else:
+            self.img = siglip.Module(
+                variant=cfg.siglip_variant,
+                num_classes=experts[0].width,
+                dtype_mm=cfg.dtype,
+                attn_impl=cfg.vision_attn_impl,
+            )
 
 
 class PanoVLA(nn.Module):

@@ -1,0 +1,107 @@
+"""A convolutional image encoder that answers with spatial keypoints (spatial soft-argmax).
+
+Where a from-scratch ViT must learn from a few hundred layouts that a target one pixel wide at
+one place in the image means one place on the table, a stack of full-resolution convolutions is
+the same detector at every pixel (translation equivariance), and a spatial soft-argmax turns
+each of its K feature maps into the expected image coordinates of what it responds to
+(Levine, Finn et al., "End-to-end training of deep visuomotor policies", 2016). A fixed camera
+then maps those coordinates to the target's position by one smooth function, which is what the
+policy or a probe has to learn from the data.
+
+image [b, h, w, 3] in [-1, 1] → convolutions at stride 1 (no pooling: a one-pixel pen must not be
+averaged away) with the pixel's own normalised coordinates appended (so a map may also say
+where it is) → K keypoint maps → per map a softmax over the h·w pixels with a learned
+temperature → (x, y) expected coordinates in [-1, 1] and the map's log-sum-exp (how strongly it
+found its feature anywhere) → per keypoint a shared layer plus the keypoint's own learned
+embedding, then a head to ``width`` → tokens [b, K, width].
+
+Einsum axis letters: b batch, p pixel (h·w flattened), k keypoint, c coordinate (x, y).
+"""
+
+from __future__ import annotations
+
+import re
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+# A variant is "kp<K>x<C>d<D>": K keypoints, C channels in each of D convolution layers.
+_VARIANT = re.compile(r"kp(\d+)x(\d+)d(\d+)")
+
+
+def decode_variant(variant: str) -> tuple[int, int, int]:
+    """Variant "kp16x32d3" → (keypoints 16, channels 32, depth 3); ValueError naming the variant."""
+    m = _VARIANT.fullmatch(variant)
+    if not m or min(int(g) for g in m.groups()) < 1:
+        raise ValueError(
+            f"unknown keypoint-encoder variant {variant!r}; expected 'kp<K>x<C>d<D>' with K "
+            "keypoints, C channels and D >= 1 convolution layers, e.g. 'kp16x32d3'"
+        )
+    k, c, d = (int(g) for g in m.groups())
+    return k, c, d
+
+
+def is_variant(variant: str) -> bool:
+    """Whether ``variant`` names a keypoint encoder (rather than a SigLIP "<size>/<patch>")."""
+    return _VARIANT.fullmatch(variant) is not None
+
+
+def pixel_grid(h: int, w: int) -> Array:
+    """[h, w, 2] each pixel centre's (x, y) in [-1, 1], x to the right, y down."""
+    ys = (jnp.arange(h, dtype=jnp.float32) + 0.5) / h * 2.0 - 1.0
+    xs = (jnp.arange(w, dtype=jnp.float32) + 0.5) / w * 2.0 - 1.0
+    return jnp.stack(jnp.meshgrid(xs, ys, indexing="xy"), axis=-1)
+
+
+def spatial_soft_argmax(maps: Array, temperature: Array) -> tuple[Array, Array]:
+    """maps [b, h, w, k] logits, temperature [k] > 0 → (expected coordinates [b, k, 2] in
+    [-1, 1] under softmax(maps / temperature) over the pixels, log-sum-exp [b, k])."""
+    b, h, w, k = maps.shape
+    logits = maps.reshape(b, h * w, k) / temperature
+    weights = jax.nn.softmax(logits, axis=1)  # [b, p, k]
+    coords = jnp.einsum("bpk,pc->bkc", weights, pixel_grid(h, w).reshape(h * w, 2))
+    return coords, jax.nn.logsumexp(logits, axis=1) - jnp.log(h * w)
+
+
+class Module(nn.Module):
+    """Keypoint encoder: image [b, h, w, 3] in [-1, 1] → (tokens [b, K, width], intermediates).
+
+    Everything but ``head`` is independent of ``width``, so that an encoder trained by a probe
+    loads into a policy of any VLM width with its head fresh (as a SigLIP's does)."""
+
+    variant: str = "kp16x32d3"  # "kp<K>x<C>d<D>", see decode_variant
+    width: int = 64  # token width: the head's output (the VLM width in a policy)
+    hidden: int = 64  # width of the per-keypoint feature MLP before the head
+    # exp(-2): sharp enough at initialisation that each map's argmax moves its coordinates
+    # (at 1 the softmax over the pixels is flat and the gradient with it; measured).
+    log_temperature_init: float = -2.0
+
+    @nn.compact
+    def __call__(self, image: Array, train: bool = False) -> tuple[Array, dict[str, Array]]:
+        """image [b, h, w, 3] → (tokens [b, K, width], {"coords" [b, K, 2] in [-1, 1],
+        "presence" [b, K] log-sum-exp of each map over the image's mean})."""
+        del train  # no dropout or batch statistics: the encoder is the same in both modes
+        keypoints, channels, depth = decode_variant(self.variant)
+        if image.ndim != 4 or image.shape[-1] != 3:
+            raise ValueError(f"keypoint encoder expects images [b, h, w, 3], got {image.shape}")
+        b, h, w, _ = image.shape
+        grid = jnp.broadcast_to(pixel_grid(h, w), (b, h, w, 2))
+        x = jnp.concatenate([jnp.asarray(image, jnp.float32), grid], axis=-1)
+        for i in range(depth):
+            x = nn.gelu(nn.Conv(channels, (3, 3), padding="SAME", name=f"conv_{i}")(x))
+        maps = nn.Conv(keypoints, (1, 1), name="keypoint_maps")(x)  # [b, h, w, K]
+        log_t = self.param(
+            "log_temperature", nn.initializers.constant(self.log_temperature_init), (keypoints,)
+        )
+        coords, presence = spatial_soft_argmax(maps, jnp.exp(log_t))
+        feats = jnp.concatenate([coords, presence[..., None]], axis=-1)  # [b, K, 3]
+        # The MLP is shared by the keypoints; attention downstream needs to know which is which.
+        identity = self.param(
+            "keypoint_embedding", nn.initializers.normal(0.02), (keypoints, self.hidden)
+        )
+        hidden = nn.gelu(nn.Dense(self.hidden, name="token_in")(feats) + identity)
+        tokens = nn.Dense(self.width, name="head")(hidden)
+        return tokens, {"coords": coords, "presence": presence}
