@@ -183,6 +183,47 @@ def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: fl
     return predict, jax.device_get(params["params"]["img"])
 
 
+COLOUR_CHANNELS = ("red", "green", "blue")
+
+
+def colour_centroid(images: np.ndarray, channel: str, margin: float = 20.0):
+    """A hand-made detector: per image [n, s, s, 3] uint8, the centroid (u, v) [n, 2] in pixels
+    of the pixels whose ``channel`` exceeds both others by more than ``margin`` levels, each
+    weighted by that excess, and whether any pixel did [n] bool."""
+    x = images.astype(np.float32)
+    c = COLOUR_CHANNELS.index(channel)
+    others = [i for i in range(3) if i != c]
+    excess = np.clip(x[..., c] - np.maximum(x[..., others[0]], x[..., others[1]]) - margin, 0, None)
+    mass = excess.sum(axis=(1, 2))
+    centre = np.arange(images.shape[1], dtype=np.float32) + 0.5
+    u = (excess.sum(axis=1) * centre).sum(axis=1) / np.maximum(mass, 1e-6)
+    v = (excess.sum(axis=2) * centre).sum(axis=1) / np.maximum(mass, 1e-6)
+    return np.stack([u, v], axis=1), mass > 0
+
+
+def _cubic(uv: np.ndarray) -> np.ndarray:
+    """[n, 2] → [n, 10] the monomials of u, v up to degree 3."""
+    u, v = uv[:, 0] / 100.0, uv[:, 1] / 100.0  # O(1) columns for the least squares
+    return np.stack(
+        [np.ones_like(u), u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], 1
+    )
+
+
+def colour_baseline(x, y, hx, channel: str):
+    """The target's (first tracked body's) x, y [m, 2] on held-out images ``hx`` from a
+    :func:`colour_centroid` detector and a cubic least-squares map from its centroid to the
+    position, fitted on the training images ``x`` [n, s, s, 3] and targets ``y`` [n, >=2]
+    where the detector fired; where it does not fire on a held-out image, the training mean.
+    What a learned encoder should at least reach from these pixels (experiments/RESULTS.md)."""
+    uv, seen = colour_centroid(x, channel)
+    if seen.sum() < 10:
+        raise ValueError(f"the {channel} detector fired on {seen.sum()} training images")
+    coef, *_ = np.linalg.lstsq(_cubic(uv[seen]), y[seen, :2], rcond=None)
+    huv, hseen = colour_centroid(hx, channel)
+    pred = np.where(hseen[:, None], _cubic(huv) @ coef, y[:, :2].mean(0))
+    return pred, hseen
+
+
 def errors(pred, truth, bodies, settings, near: float, baseline) -> dict:
     """Per body: {"frames", "rmse_cm", "median_cm", "within_3cm", the median absolute forward
     and lateral errors ("forward_median_abs_cm", "lateral_median_abs_cm"), the same three of the
@@ -275,6 +316,12 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--colour-baseline", choices=COLOUR_CHANNELS,
+        help="also report a hand-made detector of the target's colour (the pen: blue): the "
+        "centroid of the pixels where this channel leads by 20 levels, mapped to the position "
+        "by a cubic fitted on the training frames",
+    )  # fmt: skip
     p.add_argument("--out", help="write the result as JSON here")
     p.add_argument("--save-encoder", help="keep the trained SigLIP here (encoder_checkpoint)")
     args = p.parse_args(argv)
@@ -339,6 +386,23 @@ def main(argv=None) -> int:
         "heldout": errors(predict(hx), hy, bodies, held_settings, args.near, baseline),
         "seconds": round(time.time() - t0, 1),
     }
+    if args.colour_baseline:
+        pred, seen = colour_baseline(frames["train_images"], y, frames["held_images"],
+                                     args.colour_baseline)  # fmt: skip
+        near = np.linalg.norm(hy[:, :2], axis=1) <= args.near
+        result["colour_baseline"] = {
+            "channel": args.colour_baseline,
+            "fired_near": float(seen[near].mean()) if near.any() else None,
+            "heldout": errors(
+                pred, hy[:, :2], bodies[:1], held_settings, args.near, y[:, :2].mean(0)
+            ),
+        }
+        b = result["colour_baseline"]["heldout"][bodies[0]]["near"]
+        if b:
+            print(f"{args.colour_baseline} detector + cubic, {bodies[0]}: within {args.near} m "
+                  f"({b['frames']} frames, the detector fired in "
+                  f"{result['colour_baseline']['fired_near']:.0%}): median {b['median_cm']:.1f} "
+                  f"cm, {b['within_3cm']:.0%} within 3 cm")  # fmt: skip
     for body in bodies:
         tr, ho = result["train"][body], result["heldout"][body]
         near = ho["near"]

@@ -170,3 +170,37 @@ def test_several_datasets_read_as_one_and_training_limited_to_the_first_episodes
                              *common]) == 2  # fmt: skip
     err = capsys.readouterr().err
     assert "--train-episodes 6: only 5 episodes" in err and err.count("\n") == 1
+
+
+def test_the_colour_detector_places_a_blue_pixel_and_falls_back_where_it_sees_none():
+    rng = np.random.default_rng(1)
+
+    def views(n):  # a blue pixel on a brown table, the target a smooth function of where it is
+        images = np.tile(np.array([150, 110, 80], np.uint8), (n, 28, 28, 1))
+        pix = rng.integers(3, 25, size=(n, 2))  # (u, v): column, row
+        images[np.arange(n), pix[:, 1], pix[:, 0]] = (40, 60, 200)
+        targets = np.stack([1.5 - 0.03 * pix[:, 1], 0.4 - 0.03 * pix[:, 0] + 1e-4 * pix[:, 0] ** 2])
+        return images, targets.T.astype(np.float32), pix
+
+    x, y, _ = views(300)
+    hx, hy, pix = views(50)
+    hx[:5] = (150, 110, 80)  # no pen in view
+    uv, seen = probe_views.colour_centroid(hx, "blue")
+    assert not seen[:5].any() and seen[5:].all()
+    np.testing.assert_allclose(uv[5:], pix[5:] + 0.5, atol=1e-4)  # the pixel's centre
+    pred, seen = probe_views.colour_baseline(x, y, hx, "blue")
+    err = np.linalg.norm(pred - hy, axis=1) * 100.0
+    assert err[5:].max() < 0.5  # cm: the cubic holds the map exactly
+    np.testing.assert_allclose(pred[:5], np.repeat(y.mean(0)[None], 5, 0), atol=1e-6)
+    with pytest.raises(ValueError, match="green detector fired on 0 training images"):
+        probe_views.colour_baseline(x, y, hx, "green")
+
+
+def test_the_cli_reports_the_colour_baseline(data, tmp_path, capsys):
+    out = tmp_path / "probe.json"
+    argv = ["--data", str(data), "--heldout-episodes", "1", "--every", "8", "--steps", "2",
+            "--colour-baseline", "blue", "--out", str(out)]  # fmt: skip
+    assert probe_views.main(argv) == 0
+    base = json.loads(out.read_text())["colour_baseline"]
+    assert base["channel"] == "blue" and set(base["heldout"]) == {"pen"}
+    assert base["heldout"]["pen"]["frames"] > 0

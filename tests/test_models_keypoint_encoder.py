@@ -25,9 +25,10 @@ def test_soft_argmax_reads_the_peak_pixel():
 
 
 def test_variants_and_shapes():
-    assert keypoint_encoder.decode_variant("kp16x32d3") == (16, 32, 3)
+    assert keypoint_encoder.decode_variant("kp16x32d3") == (16, 32, 3, "softmax")
+    assert keypoint_encoder.decode_variant("kp64x32d1-relu") == (64, 32, 1, "relu")
     assert keypoint_encoder.is_variant("kp8x16d2") and not keypoint_encoder.is_variant("tiny/14")
-    for bad in ("kp0x32d3", "kp16x32", "tiny/14"):
+    for bad in ("kp0x32d3", "kp16x32", "kp16x32d3-max", "tiny/14"):
         with pytest.raises(ValueError, match="keypoint-encoder variant"):
             keypoint_encoder.decode_variant(bad)
     module = keypoint_encoder.Module(variant="kp5x4d1", width=12)
@@ -125,3 +126,15 @@ def test_a_probes_encoder_loads_into_a_policy_of_another_width(tmp_path):
     np.testing.assert_array_equal(img["head"]["kernel"], policy_img["params"]["head"]["kernel"])
     with pytest.raises(ValueError, match="local views use SigLIP 'tiny/14'"):
         encoder_checkpoint.overlay_image(params, tmp_path / "enc", "tiny/14")
+
+
+def test_relu_centroid_is_a_thresholded_detectors_centroid():
+    maps = np.full((1, 4, 4, 2), -1.0, np.float32)
+    maps[0, 1, 2, 0], maps[0, 3, 0, 0] = 3.0, 1.0  # two positive pixels, weights 3 and 1
+    coords, presence = keypoint_encoder.relu_centroid(maps)
+    grid = np.asarray(keypoint_encoder.pixel_grid(4, 4))
+    want = (3 * grid[1, 2] + grid[3, 0]) / 4
+    np.testing.assert_allclose(np.asarray(coords[0, 0]), want, atol=2e-3)
+    # A map with nothing positive has no centroid: it reads 0 and a presence far below.
+    np.testing.assert_allclose(np.asarray(coords[0, 1]), 0.0, atol=1e-6)
+    assert float(presence[0, 1]) < float(presence[0, 0]) - 5

@@ -44,7 +44,7 @@ def _image_encoder_forward(cfg: ModelConfig, vlm_width: int) -> tuple[float, int
     """(forward FLOPs of one local view through the image encoder and its head, its tokens)."""
     h, w = cfg.image_size
     if keypoint_encoder.is_variant(cfg.siglip_variant):
-        k, c, depth = keypoint_encoder.decode_variant(cfg.siglip_variant)
+        k, c, depth, _ = keypoint_encoder.decode_variant(cfg.siglip_variant)
         hidden = keypoint_encoder.Module.hidden
         convs = 9 * (3 + 2) * c + (depth - 1) * 9 * c * c + c * k  # MACs per pixel
         soft_argmax = 3 * k  # the coordinates and the log-sum-exp per pixel

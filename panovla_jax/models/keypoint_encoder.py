@@ -28,20 +28,22 @@ import jax.numpy as jnp
 
 Array = jax.Array
 
-# A variant is "kp<K>x<C>d<D>": K keypoints, C channels in each of D convolution layers.
-_VARIANT = re.compile(r"kp(\d+)x(\d+)d(\d+)")
+# A variant is "kp<K>x<C>d<D>[-relu]": K keypoints, C channels in each of D convolution layers;
+# each map read by the spatial soft-argmax, or with "-relu" by the centroid of its positive part.
+_VARIANT = re.compile(r"kp(\d+)x(\d+)d(\d+)(-relu)?")
 
 
-def decode_variant(variant: str) -> tuple[int, int, int]:
-    """Variant "kp16x32d3" → (keypoints 16, channels 32, depth 3); ValueError naming the variant."""
+def decode_variant(variant: str) -> tuple[int, int, int, str]:
+    """Variant "kp16x32d3" → (keypoints 16, channels 32, depth 3, weighting "softmax");
+    "kp64x32d1-relu" → (64, 32, 1, "relu"). ValueError naming the variant."""
     m = _VARIANT.fullmatch(variant)
-    if not m or min(int(g) for g in m.groups()) < 1:
+    if not m or min(int(g) for g in m.groups()[:3]) < 1:
         raise ValueError(
-            f"unknown keypoint-encoder variant {variant!r}; expected 'kp<K>x<C>d<D>' with K "
-            "keypoints, C channels and D >= 1 convolution layers, e.g. 'kp16x32d3'"
+            f"unknown keypoint-encoder variant {variant!r}; expected 'kp<K>x<C>d<D>[-relu]' with "
+            "K keypoints, C channels and D >= 1 convolution layers, e.g. 'kp16x32d3'"
         )
-    k, c, d = (int(g) for g in m.groups())
-    return k, c, d
+    k, c, d = (int(g) for g in m.groups()[:3])
+    return k, c, d, "relu" if m.group(4) else "softmax"
 
 
 def is_variant(variant: str) -> bool:
@@ -66,13 +68,23 @@ def spatial_soft_argmax(maps: Array, temperature: Array) -> tuple[Array, Array]:
     return coords, jax.nn.logsumexp(logits, axis=1) - jnp.log(h * w)
 
 
+def relu_centroid(maps: Array) -> tuple[Array, Array]:
+    """maps [b, h, w, k] → (centroid [b, k, 2] in [-1, 1] of each map's positive part (0 where
+    it has none), log of its mean positive mass [b, k])."""
+    b, h, w, k = maps.shape
+    weights = jax.nn.relu(maps.reshape(b, h * w, k))
+    mass = weights.sum(axis=1)  # [b, k]
+    moments = jnp.einsum("bpk,pc->bkc", weights, pixel_grid(h, w).reshape(h * w, 2))
+    return moments / (mass[..., None] + 1e-3), jnp.log(mass / (h * w) + 1e-6)
+
+
 class Module(nn.Module):
     """Keypoint encoder: image [b, h, w, 3] in [-1, 1] → (tokens [b, K, width], intermediates).
 
     Everything but ``head`` is independent of ``width``, so that an encoder trained by a probe
     loads into a policy of any VLM width with its head fresh (as a SigLIP's does)."""
 
-    variant: str = "kp16x32d3"  # "kp<K>x<C>d<D>", see decode_variant
+    variant: str = "kp16x32d3"  # "kp<K>x<C>d<D>[-relu]", see decode_variant
     width: int = 64  # token width: the head's output (the VLM width in a policy)
     hidden: int = 64  # width of the per-keypoint feature MLP before the head
     # exp(-2): sharp enough at initialisation that each map's argmax moves its coordinates
@@ -84,7 +96,7 @@ class Module(nn.Module):
         """image [b, h, w, 3] → (tokens [b, K, width], {"coords" [b, K, 2] in [-1, 1],
         "presence" [b, K] log-sum-exp of each map over the image's mean})."""
         del train  # no dropout or batch statistics: the encoder is the same in both modes
-        keypoints, channels, depth = decode_variant(self.variant)
+        keypoints, channels, depth, weighting = decode_variant(self.variant)
         if image.ndim != 4 or image.shape[-1] != 3:
             raise ValueError(f"keypoint encoder expects images [b, h, w, 3], got {image.shape}")
         b, h, w, _ = image.shape
@@ -93,10 +105,13 @@ class Module(nn.Module):
         for i in range(depth):
             x = nn.gelu(nn.Conv(channels, (3, 3), padding="SAME", name=f"conv_{i}")(x))
         maps = nn.Conv(keypoints, (1, 1), name="keypoint_maps")(x)  # [b, h, w, K]
-        log_t = self.param(
-            "log_temperature", nn.initializers.constant(self.log_temperature_init), (keypoints,)
-        )
-        coords, presence = spatial_soft_argmax(maps, jnp.exp(log_t))
+        if weighting == "softmax":
+            log_t = self.param(
+                "log_temperature", nn.initializers.constant(self.log_temperature_init), (keypoints,)
+            )
+            coords, presence = spatial_soft_argmax(maps, jnp.exp(log_t))
+        else:  # "relu": a thresholded detector's centroid
+            coords, presence = relu_centroid(maps)
         feats = jnp.concatenate([coords, presence[..., None]], axis=-1)  # [b, K, 3]
         # The MLP is shared by the keypoints; attention downstream needs to know which is which.
         identity = self.param(
