@@ -8,12 +8,16 @@ each of its K feature maps into the expected image coordinates of what it respon
 then maps those coordinates to the target's position by one smooth function, which is what the
 policy or a probe has to learn from the data.
 
+Measured on Move Pen (experiments/RESULTS.md, 2026-12-24): it can represent a detector that
+places the pen to 1.5–2.1 cm at 56², but from a random start it did not find one.
+
 image [b, h, w, 3] in [-1, 1] → convolutions at stride 1 (no pooling: a one-pixel pen must not be
 averaged away) with the pixel's own normalised coordinates appended (so a map may also say
 where it is) → K keypoint maps → per map a softmax over the h·w pixels with a learned
-temperature → (x, y) expected coordinates in [-1, 1] and the map's log-sum-exp (how strongly it
-found its feature anywhere) → per keypoint a shared layer plus the keypoint's own learned
-embedding, then a head to ``width`` → tokens [b, K, width].
+temperature (or, for "-relu" variants, the weights of its positive part) → (x, y) expected
+coordinates in [-1, 1] and how strongly the map found its feature anywhere → per keypoint a
+shared layer plus the keypoint's own learned embedding, then a head to ``width`` → tokens
+[b, K, width].
 
 Einsum axis letters: b batch, p pixel (h·w flattened), k keypoint, c coordinate (x, y).
 """
