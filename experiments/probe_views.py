@@ -7,7 +7,7 @@
 An image policy can only drive to the pen if its local views tell it where the pen is, to about
 the stop tolerance (a few centimetres). This trains, from scratch, the model's own image encoder
 (SigLIP ``variant`` at ``size``², every patch token kept, as the policy reads them, or a
-keypoint encoder ``kp<K>x<C>d<D>``, its K tokens) with one
+keypoint encoder ``kp<K>x<C>d<D>[-relu]``, its K tokens) with one
 linear head on the flattened tokens, to regress the task's tracked bodies' positions in the
 robot's current base frame (``privileged_state``: x forward, y left, metres) from one camera,
 on every ``every``-th frame before the grasp. The last ``heldout-episodes`` episodes of the
@@ -306,7 +306,7 @@ def main(argv=None) -> int:
     p.add_argument(
         "--variant", default="tiny/14",
         help="the local-view encoder: SigLIP '<size>/<patch>' (the CPU tier's tiny/14) or a "
-        "keypoint encoder 'kp<K>x<C>d<D>' (e.g. kp16x32d3)",
+        "keypoint encoder 'kp<K>x<C>d<D>[-relu]' (e.g. kp16x32d3)",
     )  # fmt: skip
     p.add_argument("--size", type=int, default=0, help="view side in px (0: as recorded)")
     p.add_argument("--heldout-episodes", type=int, default=30)

@@ -1,13 +1,18 @@
 """The keypoint encoder: its soft-argmax reads a peak's pixel, and it locates a one-pixel dot at
 positions it was not trained on (what the from-scratch ViT could not do for the pen)."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import optax
 import pytest
 from flax import linen as nn
 
-from panovla_jax.models import keypoint_encoder
+from experiments import configs
+from panovla_jax import embodiment
+from panovla_jax.models import encoder_checkpoint, keypoint_encoder
+from panovla_jax.models.panovla import PanoVLA, PanoVLAModel
 
 
 def test_soft_argmax_reads_the_peak_pixel():
@@ -84,12 +89,6 @@ def test_locates_a_one_pixel_dot_where_it_was_not_trained():
 
 @pytest.mark.slow  # a policy's compile: about a minute on 2 cores
 def test_a_policy_reads_its_views_through_keypoints():
-    import dataclasses
-
-    from experiments import configs
-    from panovla_jax import embodiment
-    from panovla_jax.models.panovla import PanoVLA, PanoVLAModel
-
     cfg = dataclasses.replace(configs.TINY_MODEL, siglip_variant="kp6x8d1")
     model = PanoVLAModel(cfg)
     params = model.init(jax.random.key(0), batch_size=2)
@@ -109,8 +108,6 @@ def test_a_policy_reads_its_views_through_keypoints():
 
 
 def test_a_probes_encoder_loads_into_a_policy_of_another_width(tmp_path):
-    from panovla_jax.models import encoder_checkpoint
-
     image = np.zeros((1, 28, 28, 3), np.float32)
     probe = keypoint_encoder.Module(variant="kp6x8d1", width=16)
     trained = probe.init(jax.random.key(7), image)["params"]

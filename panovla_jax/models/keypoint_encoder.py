@@ -98,7 +98,8 @@ class Module(nn.Module):
     @nn.compact
     def __call__(self, image: Array, train: bool = False) -> tuple[Array, dict[str, Array]]:
         """image [b, h, w, 3] → (tokens [b, K, width], {"coords" [b, K, 2] in [-1, 1],
-        "presence" [b, K] log-sum-exp of each map over the image's mean})."""
+        "presence" [b, K] how strongly each map fired: the second output of
+        spatial_soft_argmax or relu_centroid})."""
         del train  # no dropout or batch statistics: the encoder is the same in both modes
         keypoints, channels, depth, weighting = decode_variant(self.variant)
         if image.ndim != 4 or image.shape[-1] != 3:

@@ -64,8 +64,9 @@ class ModelConfig:
     vlm_variant: str = "gemma_2b"  # gemma.VARIANTS name of the VLM expert
     action_expert_variant: str = "gemma_300m"  # gemma.VARIANTS name of the action expert
     pano_expert_variant: str = "pano_100m"  # gemma.VARIANTS name of the panorama expert
-    # The local views' encoder: a SigLIP "<size>/<patch>", or a keypoint encoder "kp<K>x<C>d<D>"
-    # (models.keypoint_encoder: convolutions and a spatial soft-argmax, K tokens per view)
+    # The local views' encoder: a SigLIP "<size>/<patch>", or a keypoint encoder
+    # "kp<K>x<C>d<D>[-relu]" (models.keypoint_encoder: convolutions read as K keypoints, K tokens
+    # per view)
     siglip_variant: str = "So400m/14"
     pano_encoder_variant: str = "base"  # pano_encoder variant (pano_features "ours" only)
     vocab_size: int = gemma.PALIGEMMA_VOCAB_SIZE  # token vocabulary of the VLM embedder
