@@ -2,7 +2,7 @@
 
 `python -m experiments.probe_views --data DIR [--camera front] [--variant tiny/14] [--size 28]
     [--heldout-episodes 30] [--every 4] [--steps 1500] [--out FILE.json] [--save-encoder DIR]
-    [--frames FILE.npz]`
+    [--frames FILE.npz] [--head linear|keypoints] [--body NAME] [--train-near]`
 
 An image policy can only drive to the pen if its local views tell it where the pen is, to about
 the stop tolerance (a few centimetres). This trains, from scratch, the model's own image encoder
@@ -17,6 +17,12 @@ body is within ``near`` metres of the base (the last part of the approach, where
 decided). A held-out error near the mean predictor's means the view does not show the body at
 this resolution and encoder size; an error of a few centimetres means it does, and a policy that
 still fails to approach has a learning problem, not a visibility one.
+
+``--head keypoints`` (keypoint encoders) reads the keypoints' coordinates and presences through
+an MLP instead of the tokens through one layer; with ``--body pen --train-near`` (fit the pen
+alone, on the frames where it is within ``near``) it is the recipe of the exploration run that
+placed the pen to 1.3 cm at 56² in 20,000 steps on an H200 (experiments/RESULTS.md, 2026-12-24,
+seventh session; that long run was made with the script, not with this option).
 
 ``--save-encoder`` keeps the trained SigLIP (without the probe's head) for a policy:
 ``image_encoder=DIR frozen=siglip_body`` in a training config whose ``model.siglip_variant`` and
@@ -130,16 +136,35 @@ def read_frames(path: Path, expected: dict) -> tuple[dict, dict]:
     return frames, meta
 
 
-def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: float, seed: int):
-    """Fits encoder + linear head on images [n, s, s, 3], targets [n, d] (standardised inside);
+PROBE_HEADS = ("linear", "keypoints")
+KEYPOINT_HEAD_HIDDEN = 256  # the "keypoints" head's hidden width
+
+
+def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: float, seed: int,
+                head: str = "linear"):  # fmt: skip
+    """Fits encoder + head on images [n, s, s, 3], targets [n, d] (standardised inside);
     → (predict(images) -> [n, d] in the targets' units, the encoder's params tree). The encoder
     is built as the policy builds its local-view SigLIP (scanned blocks), so the tree fits
-    ``PaliGemma/img`` there."""
+    ``PaliGemma/img`` there.
+
+    head "linear": one Dense layer on the flattened tokens. "keypoints" (keypoint encoders
+    only): a GELU MLP (KEYPOINT_HEAD_HIDDEN) on the flattened keypoint coordinates and
+    presences [b, 3K], the encoder's intermediates, so that the probe reads where each map fired
+    rather than the tokens' learned embedding of it (what moved a from-scratch keypoint encoder
+    onto the pen, experiments/RESULTS.md)."""
     import jax
+    import jax.numpy as jnp
     import optax
     from flax import linen as nn
 
     from panovla_jax.models import keypoint_encoder, siglip
+
+    if head not in PROBE_HEADS:
+        raise ValueError(f"head must be one of {', '.join(PROBE_HEADS)}, got {head!r}")
+    if head == "keypoints" and not keypoint_encoder.is_variant(variant):
+        raise ValueError(
+            f"--head keypoints needs a keypoint encoder 'kp<K>x<C>d<D>', not {variant!r}"
+        )
 
     def make_encoder():  # built inside the probe, so that its params sit under "img"
         if keypoint_encoder.is_variant(variant):
@@ -152,7 +177,11 @@ def train_probe(images, targets, *, variant: str, steps: int, batch: int, lr: fl
     class Probe(nn.Module):
         @nn.compact
         def __call__(self, x):  # [b, s, s, 3] → [b, d]
-            tokens, _ = make_encoder()(x)  # [b, n, width]
+            tokens, found = make_encoder()(x)  # [b, n, width]
+            if head == "keypoints":
+                feats = jnp.concatenate([found["coords"], found["presence"][..., None]], -1)
+                hidden = nn.gelu(nn.Dense(KEYPOINT_HEAD_HIDDEN)(feats.reshape(len(feats), -1)))
+                return nn.Dense(targets.shape[1])(hidden)
             return nn.Dense(targets.shape[1])(tokens.reshape(len(tokens), -1))
 
     model = Probe()
@@ -317,6 +346,18 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--head", choices=PROBE_HEADS, default="linear",
+        help="linear: one layer on the flattened tokens; keypoints (kp variants): an MLP on the "
+        "keypoints' coordinates and presences",
+    )  # fmt: skip
+    p.add_argument(
+        "--body", help="train and report this tracked body alone (move_pen: pen or pen_holder)"
+    )
+    p.add_argument(
+        "--train-near", action="store_true",
+        help="train only on frames whose (first, or --body) body is within --near metres",
+    )  # fmt: skip
+    p.add_argument(
         "--colour-baseline", choices=COLOUR_CHANNELS,
         help="also report a hand-made detector of the target's colour (the pen: blue): the "
         "centroid of the pixels where this channel leads by 20 levels, mapped to the position "
@@ -361,14 +402,30 @@ def main(argv=None) -> int:
         print(f"probe_views: {args.data}: {PRIVILEGED_EXTRA} has {y.shape[1] // 2} bodies, "
               f"{args.task} tracks {len(bodies)}", file=sys.stderr)  # fmt: skip
         return 2
+    if args.body is not None:
+        if args.body not in bodies:
+            print(f"probe_views: --body {args.body}: {args.task} tracks {', '.join(bodies)}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        k = bodies.index(args.body)
+        bodies, y, hy = (args.body,), y[:, 2 * k : 2 * k + 2], hy[:, 2 * k : 2 * k + 2]
+    fit_x, fit_y = x, y
+    if args.train_near:
+        keep = np.linalg.norm(y[:, :2], axis=1) <= args.near
+        if not keep.any():
+            print(f"probe_views: --train-near: no training frame has {bodies[0]} within "
+                  f"--near {args.near} m", file=sys.stderr)  # fmt: skip
+            return 2
+        fit_x, fit_y = x[keep], y[keep]
     t0 = time.time()
     try:
-        predict, encoder = train_probe(x, y, variant=args.variant, steps=args.steps,
-                                       batch=args.batch, lr=args.lr, seed=args.seed)  # fmt: skip
+        predict, encoder = train_probe(fit_x, fit_y, variant=args.variant, steps=args.steps,
+                                       batch=args.batch, lr=args.lr, seed=args.seed,
+                                       head=args.head)  # fmt: skip
     except ValueError as e:
         print(f"probe_views: {e}", file=sys.stderr)
         return 2
-    baseline = y.mean(0)
+    baseline = fit_y.mean(0)
     data = meta["data"][0] if len(meta["data"]) == 1 else meta["data"]  # as given
     result = {
         "data": data,
@@ -377,7 +434,10 @@ def main(argv=None) -> int:
         "size": size,
         "variant": args.variant,
         "steps": args.steps,
-        "train_frames": len(x),
+        "head": args.head,
+        "bodies": list(bodies),
+        "train_near": args.train_near,
+        "train_frames": len(fit_x),
         "heldout_frames": len(hx),
         "heldout_episodes": args.heldout_episodes,
         "train_episodes": meta.get("train_episodes_used"),

@@ -204,3 +204,34 @@ def test_the_cli_reports_the_colour_baseline(data, tmp_path, capsys):
     base = json.loads(out.read_text())["colour_baseline"]
     assert base["channel"] == "blue" and set(base["heldout"]) == {"pen"}
     assert base["heldout"]["pen"]["frames"] > 0
+
+
+def test_the_keypoint_head_fits_one_body_on_the_near_frames(data, tmp_path):
+    out = tmp_path / "kp.json"
+    base = ["--data", str(data), "--heldout-episodes", "1", "--every", "4", "--steps", "3",
+            "--variant", "kp4x4d1-relu"]  # fmt: skip
+    assert probe_views.main([*base, "--out", str(out)]) == 0
+    every_frame = json.loads(out.read_text())
+    argv = [*base, "--head", "keypoints", "--body", "pen", "--train-near", "--near", "0.9",
+            "--out", str(out)]  # fmt: skip
+    assert probe_views.main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["head"] == "keypoints" and result["bodies"] == ["pen"] and result["train_near"]
+    assert set(result["heldout"]) == {"pen"} and result["heldout"]["pen"]["frames"] > 0
+    # Only the frames with the pen within 0.9 m were fitted: fewer than all of them, not none.
+    assert 0 < result["train_frames"] < every_frame["train_frames"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--head", "keypoints"], "--head keypoints needs a keypoint encoder"),
+        (["--body", "cup"], "--body cup: move_pen tracks pen, pen_holder"),
+        (["--train-near", "--near", "0.01"], "--train-near: no training frame has pen within"),
+    ],
+)
+def test_bad_probe_options_are_one_line_and_exit_2(data, extra, message, capsys):
+    argv = ["--data", str(data), "--heldout-episodes", "1", "--steps", "2", *extra]
+    assert probe_views.main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and err.count("\n") == 1

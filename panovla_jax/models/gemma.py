@@ -84,6 +84,10 @@ VARIANTS: dict[str, GemmaConfig] = {
     "tiny_pano": GemmaConfig(48, 2, 96, 2, 1, 16),
     # A wider action expert in the tiny geometry: the CPU recipe's (experiments/RESULTS.md).
     "mini_action": GemmaConfig(128, 2, 512, 2, 1, 16),
+    # The CPU recipe's geometry at twice the depth (all experts of a model share the depth):
+    # the capacity question of the privileged control (experiments/RESULTS.md, 2026-12-24).
+    "tiny_vlm_d4": GemmaConfig(64, 4, 128, 2, 1, 16),
+    "mini_action_d4": GemmaConfig(128, 4, 512, 2, 1, 16),
     # The tiny geometry with a key/value channel 4x as wide: two key/value heads of width 32
     # per layer instead of one of 16. It is the only path from the prefix and the panorama
     # expert to the action expert (experiments/RESULTS.md).

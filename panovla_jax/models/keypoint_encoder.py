@@ -9,7 +9,9 @@ then maps those coordinates to the target's position by one smooth function, whi
 policy or a probe has to learn from the data.
 
 Measured on Move Pen (experiments/RESULTS.md, 2026-12-24): it can represent a detector that
-places the pen to 1.5–2.1 cm at 56², but from a random start it did not find one.
+places the pen to 1.5–2.1 cm at 56²; from a random start it did not find one in the CPU's 3,000
+steps (3.7 cm at best), and did in 20,000 on an H200 (1.3 cm held-out, 80% within 3 cm: the
+"-relu" bank kp64x32d1 read by an MLP, trained on the frames near the pen).
 
 image [b, h, w, 3] in [-1, 1] → convolutions at stride 1 (no pooling: a one-pixel pen must not be
 averaged away) with the pixel's own normalised coordinates appended (so a map may also say
@@ -74,12 +76,18 @@ def spatial_soft_argmax(maps: Array, temperature: Array) -> tuple[Array, Array]:
 
 def relu_centroid(maps: Array) -> tuple[Array, Array]:
     """maps [b, h, w, k] → (centroid [b, k, 2] in [-1, 1] of each map's positive part (0 where
-    it has none), log of its mean positive mass [b, k])."""
+    it has none), log of its total positive mass + 1e-3 [b, k]).
+
+    The total, not the mean over the pixels: a detector that fires on the pen's few pixels then
+    reads near 0 and one that finds nothing at log(1e-3), where the mean's log put both near
+    its floor (about -14 at 56²); with the mean the probe's keypoint head did not move in 1,500
+    steps (9.8 cm near, the mean predictor 10.5), with the total it reached 6.8 cm
+    (experiments/RESULTS.md, 2026-12-24, seventh session)."""
     b, h, w, k = maps.shape
     weights = jax.nn.relu(maps.reshape(b, h * w, k))
-    mass = weights.sum(axis=1)  # [b, k]
+    mass = weights.sum(axis=1) + 1e-3  # [b, k]
     moments = jnp.einsum("bpk,pc->bkc", weights, pixel_grid(h, w).reshape(h * w, 2))
-    return moments / (mass[..., None] + 1e-3), jnp.log(mass / (h * w) + 1e-6)
+    return moments / mass[..., None], jnp.log(mass)
 
 
 class Module(nn.Module):
