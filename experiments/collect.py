@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import multiprocessing
 import sys
 import time
 
@@ -135,6 +136,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         "With --append: the dataset's own",
     )  # fmt: skip
     p.add_argument("--append", action="store_true", help="add to existing datasets")
+    p.add_argument(
+        "--workers", type=int, default=1,
+        help="processes that run and render attempts (the dataset is the same as with 1: "
+        "episodes are written in attempt order)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     if args.task not in TASKS:
         p.error(f"unknown task {args.task!r}; known tasks: {', '.join(TASKS)}")
@@ -143,6 +149,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"task {args.task!r} has no setting {args.setting!r}; known: {task.settings}")
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.workers < 1:
+        p.error(f"--workers must be >= 1, got {args.workers}")
     if args.image_size < 8 or args.pano_height < 8:
         p.error("--image-size and --pano-height must be at least 8 pixels")
     if args.keep_fisheye and args.pano_source != "fisheye":
@@ -251,15 +259,9 @@ class Collector:
         )
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    try:
-        noise = ActionNoise.parse(args.action_noise) if args.action_noise else None
-    except ValueError as e:
-        print(f"error: --action-noise: {e}", file=sys.stderr)
-        return 2
-    collector = Collector(
-        args.task,
+def _collector_options(args: argparse.Namespace, noise: ActionNoise | None) -> dict:
+    return dict(
+        task_name=args.task,
         image_size=args.image_size,
         pano_height=args.pano_height,
         max_steps=args.max_steps,
@@ -273,9 +275,64 @@ def main(argv=None) -> int:
         grasp_dwell=args.grasp_dwell,
         inset=args.inset,
     )
+
+
+def _attempt(collector: Collector, seed: int, i: int, setting: str, render_failures: bool):
+    """Attempt ``i``: (success, its Episode or None, rollout seconds, render seconds). A failed
+    attempt is rendered only for a failures dataset."""
+    t0 = time.perf_counter()
+    key = jax.random.fold_in(jax.random.key(seed), i)
+    rollout = collector.attempt(key, setting)
+    t1 = time.perf_counter()
+    ok = bool(rollout["success"])
+    episode = collector.episode(rollout, setting, key) if ok or render_failures else None
+    return ok, episode, t1 - t0, time.perf_counter() - t1
+
+
+# One Collector per worker process, built by _start_worker.
+_worker_collector: Collector | None = None
+
+
+def _start_worker(options: dict) -> None:
+    global _worker_collector
+    # A worker only steps MuJoCo and renders on the host: on a GPU machine, JAX initialising the
+    # card in every worker would claim its memory (data_pipeline.loader's workers, likewise).
+    jax.config.update("jax_platforms", "cpu")
+    _worker_collector = Collector(**options)
+
+
+def _worker_attempt(job: tuple) -> tuple:
+    return _attempt(_worker_collector, *job)
+
+
+def _attempts(args, options: dict, collector: Collector, settings: list[str]):
+    """Yields (setting, attempt's result) in attempt order, from this process or a pool."""
+    jobs = [
+        (args.seed, i, settings[i % len(settings)], args.failures_out is not None)
+        for i in range(args.episodes)
+    ]
+    if args.workers == 1:
+        for job in jobs:
+            yield job[2], _attempt(collector, *job)
+        return
+    # spawn: a forked child would inherit the parent's JAX and MuJoCo state.
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(args.workers, initializer=_start_worker, initargs=(options,)) as pool:
+        for job, result in zip(jobs, pool.imap(_worker_attempt, jobs)):
+            yield job[2], result
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        noise = ActionNoise.parse(args.action_noise) if args.action_noise else None
+    except ValueError as e:
+        print(f"error: --action-noise: {e}", file=sys.stderr)
+        return 2
+    options = _collector_options(args, noise)
+    collector = Collector(**options)
     task = collector.task
     settings = [args.setting] if args.setting else list(task.settings)
-    base_key = jax.random.key(args.seed)
     tally = {s: [0, 0] for s in settings}  # setting -> [successes, attempts]
     frames = 0
     sim_time = render_time = 0.0
@@ -285,6 +342,7 @@ def main(argv=None) -> int:
         jpeg_chroma=args.jpeg_chroma,
         append=args.append,
     )
+    wall = time.perf_counter()
     with contextlib.ExitStack() as stack:
         try:
             writer = stack.enter_context(DatasetWriter(args.out, **writer_opts))
@@ -297,25 +355,24 @@ def main(argv=None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 1
         # Both writers commit each finished episode (durable); leaving the with, on Ctrl-C
-        # too, closes both, so neither dataset loses what it holds.
-        bar = tqdm(range(args.episodes), desc=f"collect {args.task}", unit="ep")
-        for i in bar:
-            setting = settings[i % len(settings)]
-            t0 = time.perf_counter()
-            key = jax.random.fold_in(base_key, i)
-            rollout = collector.attempt(key, setting)
-            t1 = time.perf_counter()
-            sim_time += t1 - t0
-            ok = bool(rollout["success"])
+        # too, closes both, so neither dataset loses what it holds. Attempts are written in
+        # order whatever the workers, so a dataset does not depend on --workers.
+        bar = tqdm(
+            _attempts(args, options, collector, settings), total=args.episodes,
+            desc=f"collect {args.task}", unit="ep",
+        )  # fmt: skip
+        for i, (setting, (ok, episode, t_sim, t_render)) in enumerate(bar):
+            sim_time += t_sim
             tally[setting][0] += ok
             tally[setting][1] += 1
             target = writer if ok else failures
             if target is not None:
-                target.add_episode(collector.episode(rollout, setting, key))
-                frames += len(rollout["frames"])
-                render_time += time.perf_counter() - t1
+                target.add_episode(episode)
+                frames += episode.num_frames
+                render_time += t_render
             done = sum(s for s, _ in tally.values())
             bar.set_postfix(success=f"{done}/{i + 1}")
+    wall = time.perf_counter() - wall
     print(f"task {args.task}: {args.episodes} attempts")
     for s, (ok, n) in tally.items():
         if n:  # fewer attempts than settings leaves some untried
@@ -324,8 +381,9 @@ def main(argv=None) -> int:
     print(f"  {'all':>12}: {total_ok}/{args.episodes} ({100.0 * total_ok / args.episodes:.1f}%)")
     print(
         f"expert rollouts {sim_time:.1f} s ({args.episodes / max(sim_time, 1e-9):.2f} episodes/s); "
-        f"rendered + written {frames} frames in {render_time:.1f} s "
-        f"({frames / max(render_time, 1e-9):.2f} frames/s)"
+        f"rendered {frames} frames in {render_time:.1f} s "
+        f"({frames / max(render_time, 1e-9):.2f} frames/s); {wall:.1f} s wall with "
+        f"{args.workers} worker(s)"
     )
     print(f"wrote {writer.num_episodes} episodes to {args.out}")
     return 0

@@ -147,3 +147,27 @@ def test_shift_target_moves_only_the_shown_pen_before_its_grasp():
     with pytest.raises(SystemExit):
         collect.parse_args(["--task", "move_block", "--episodes", "1", "--out", "x",
                             "--shift-target", "0.1"])  # fmt: skip
+
+
+def test_workers_write_the_same_dataset_as_one_process(tmp_path):
+    from experiments import collect
+
+    def run(name, workers):
+        root = tmp_path / name
+        argv = [*FLAGS, "--episodes", "3", "--out", str(root / "ok"),
+                "--failures-out", str(root / "failed"), "--workers", str(workers)]  # fmt: skip
+        assert collect.main(argv) == 0
+        return Dataset(root / "failed")
+
+    one, two = run("one", 1), run("two", 2)
+    assert one.num_episodes == two.num_episodes == 3
+    for i in range(3):
+        a, b = one.episode(i), two.episode(i)
+        assert a.spatial_setting == b.spatial_setting
+        np.testing.assert_array_equal(a.state, b.state)
+        np.testing.assert_array_equal(a.action, b.action)
+        np.testing.assert_array_equal(a.pano, b.pano)
+        for cam, img in a.images.items():
+            np.testing.assert_array_equal(img, b.images[cam])
+    with pytest.raises(SystemExit):
+        collect.main([*FLAGS, "--episodes", "1", "--out", str(tmp_path / "x"), "--workers", "0"])
