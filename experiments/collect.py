@@ -305,13 +305,14 @@ def _worker_attempt(job: tuple) -> tuple:
     return _attempt(_worker_collector, *job)
 
 
-def _attempts(args, options: dict, collector: Collector, settings: list[str]):
+def _attempts(args, options: dict, settings: list[str]):
     """Yields (setting, attempt's result) in attempt order, from this process or a pool."""
     jobs = [
         (args.seed, i, settings[i % len(settings)], args.failures_out is not None)
         for i in range(args.episodes)
     ]
     if args.workers == 1:
+        collector = Collector(**options)
         for job in jobs:
             yield job[2], _attempt(collector, *job)
         return
@@ -330,8 +331,7 @@ def main(argv=None) -> int:
         print(f"error: --action-noise: {e}", file=sys.stderr)
         return 2
     options = _collector_options(args, noise)
-    collector = Collector(**options)
-    task = collector.task
+    task = get_task(args.task)
     settings = [args.setting] if args.setting else list(task.settings)
     tally = {s: [0, 0] for s in settings}  # setting -> [successes, attempts]
     frames = 0
@@ -358,7 +358,7 @@ def main(argv=None) -> int:
         # too, closes both, so neither dataset loses what it holds. Attempts are written in
         # order whatever the workers, so a dataset does not depend on --workers.
         bar = tqdm(
-            _attempts(args, options, collector, settings), total=args.episodes,
+            _attempts(args, options, settings), total=args.episodes,
             desc=f"collect {args.task}", unit="ep",
         )  # fmt: skip
         for i, (setting, (ok, episode, t_sim, t_render)) in enumerate(bar):
