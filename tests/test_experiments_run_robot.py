@@ -205,7 +205,16 @@ def test_robot_runs_the_loop_and_ends_stopped(rig, server, tmp_path, capsys):
 
 def test_a_silent_arm_is_a_robot_fault(rig, server, tmp_path, capsys):
     path, devices = rig
-    threading.Timer(0.5, devices["left"].stop).start()
+    from tests.robot_sim_devices import wait_until
+
+    def stop_the_arm_mid_run():
+        # On the loop's first base motion, not on a clock: under CI load the rig's connect alone
+        # can outlast any fixed delay, and an arm lost while connecting is a setup error (exit 1).
+        moving = lambda: any(cmd[0] != 0.0 for _, cmd in list(devices["base"].commands))  # noqa: E731
+        if wait_until(moving, timeout=30.0):
+            devices["left"].stop()
+
+    threading.Thread(target=stop_the_arm_mid_run, daemon=True).start()
     t0 = time.monotonic()
     rc = run_robot.main(["--server", server.uri, "--robot", str(path), "--prompt", "move the pen",
                          "--max-steps", "250", "--no-progress"])  # fmt: skip
