@@ -482,7 +482,9 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         pano_size=tuple(model.pano_size),
         action_horizon=model.action_horizon,
         model_action_dim=model.action_dim,
-        tokenizer=load_prompt_tokenizer(tokenizer_path, model.max_token_len),
+        tokenizer=load_prompt_tokenizer(
+            tokenizer_path, model.max_token_len, with_state=getattr(model, "prompt_state", True)
+        ),
         augment=data.augment,
         num_workers=data.num_workers,
         privileged=data.privileged_state,

@@ -255,18 +255,27 @@ class PromptTokenizerFn:
     loads the SentencePiece model in each process on first use.
     """
 
-    def __init__(self, model_path: str | os.PathLike, max_len: int, strict: bool = False):
+    def __init__(
+        self,
+        model_path: str | os.PathLike,
+        max_len: int,
+        strict: bool = False,
+        with_state: bool = True,
+    ):
+        self.model_path, self.max_len, self.strict = Path(model_path), int(max_len), strict
+        self.with_state = with_state
+        self._tok = self._load()  # fails early on a bad path
+
+    def _load(self):
         from panovla_jax.models.tokenizer import PromptTokenizer
 
-        self.model_path, self.max_len, self.strict = Path(model_path), int(max_len), strict
-        # fails early on a bad path
-        self._tok = PromptTokenizer(self.model_path, self.max_len, strict=strict)
+        return PromptTokenizer(
+            self.model_path, self.max_len, strict=self.strict, with_state=self.with_state
+        )
 
     def __call__(self, instruction: str, state_norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._tok is None:
-            from panovla_jax.models.tokenizer import PromptTokenizer
-
-            self._tok = PromptTokenizer(self.model_path, self.max_len, strict=self.strict)
+            self._tok = self._load()
         return self._tok.tokenize(instruction, state_norm)
 
     def __getstate__(self):
@@ -274,16 +283,18 @@ class PromptTokenizerFn:
             "model_path": self.model_path,
             "max_len": self.max_len,
             "strict": self.strict,
+            "with_state": self.with_state,
             "_tok": None,
         }
 
 
 def load_prompt_tokenizer(
-    model_path: str | os.PathLike, max_len: int, *, strict: bool = False
+    model_path: str | os.PathLike, max_len: int, *, strict: bool = False, with_state: bool = True
 ) -> Tokenizer:
     """The model's tokenizer (``panovla_jax.models.tokenizer.PromptTokenizer``) as a callable;
-    ``strict`` (serving) refuses prompts over ``max_len`` tokens instead of truncating."""
-    return PromptTokenizerFn(model_path, max_len, strict)
+    ``strict`` (serving) refuses prompts over ``max_len`` tokens instead of truncating;
+    ``with_state``: the model's ``prompt_state`` (the state's bins in the prompt)."""
+    return PromptTokenizerFn(model_path, max_len, strict, with_state)
 
 
 # -- the model-facing transforms -------------------------------------------------------------

@@ -324,7 +324,8 @@ def build_transforms(
     path = Path(tokenizer_path)
     if not path.is_file():
         raise PolicyError(f"tokenizer {path} not found; pass --tokenizer FILE")
-    probe = PromptTokenizer(path, model.max_token_len)
+    with_state = model.prompt_state
+    probe = PromptTokenizer(path, model.max_token_len, with_state=with_state)
     vocab = probe.vocab_size
     if vocab > model.vocab_size:
         raise PolicyError(
@@ -337,7 +338,10 @@ def build_transforms(
         pano_size=tuple(model.pano_size),
         model_action_dim=model.action_dim,
         tokenizer=load_prompt_tokenizer(
-            path, model.max_token_len, strict=prompts_can_fit(probe, model.max_token_len)
+            path,
+            model.max_token_len,
+            strict=prompts_can_fit(probe, model.max_token_len),
+            with_state=with_state,
         ),
         augment=None,
         hidden_state=tuple(hidden_state),
@@ -354,7 +358,8 @@ def prompts_can_fit(tokenizer: PromptTokenizer, max_len: int) -> bool:
     debug models), strict tokenizing would refuse every prompt, so serving truncates as
     training did."""
     state = discretize_state(np.zeros(embodiment.STATE_DIM, np.float32))
-    return len(tokenizer.encode(format_prompt("go", state))) <= max_len
+    prompt = format_prompt("go", state if tokenizer.with_state else None)
+    return len(tokenizer.encode(prompt)) <= max_len
 
 
 def make_transforms_factory(

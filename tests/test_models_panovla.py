@@ -302,6 +302,10 @@ def test_config_validation_messages():
         ModelConfig(method="pi0")
     with pytest.raises(ValueError, match="pano_size"):
         ModelConfig(pano_size=(16, 16))
+    # A prompt without the state needs another way in for it.
+    with pytest.raises(ValueError, match="never sees the state"):
+        ModelConfig(prompt_state=False)
+    ModelConfig(prompt_state=False, state_to_actions=True)
 
 
 def test_resize_with_pad_keeps_aspect():

@@ -52,6 +52,28 @@ def test_tokenize_bos_padding_and_mask(model_path):
     assert tokenizer.decode(ids[1:n]) == expected_text  # identity normalisation keeps "\n"
 
 
+def test_a_prompt_without_the_state_is_the_instruction_alone(model_path):
+    assert tok.format_prompt(" move_the pen ", None) == "Task: move the pen;\nAction: "
+    plain = tok.PromptTokenizer(model_path, max_len=64, with_state=False)
+    with_state = tok.PromptTokenizer(model_path, max_len=64)
+    a = plain.tokenize("move the pen into the box", np.full(embodiment.STATE_DIM, -0.9))
+    b = plain.tokenize("move the pen into the box", np.full(embodiment.STATE_DIM, 0.7))
+    # The state no longer reaches the text: two states, one prompt, and far fewer tokens.
+    np.testing.assert_array_equal(a[0], b[0])
+    full = with_state.tokenize("move the pen into the box", np.full(embodiment.STATE_DIM, 0.7))
+    assert a[1].sum() + embodiment.STATE_DIM <= full[1].sum()
+    assert plain.decode(a[0][1 : a[1].sum()]) == "Task: move the pen into the box;\nAction: "
+    with pytest.raises(ValueError, match="state must be"):
+        plain.tokenize("move the pen", np.zeros((2, 3)))
+
+
+def test_strict_refusal_says_whether_the_state_was_counted(model_path):
+    plain = tok.PromptTokenizer(model_path, max_len=4, strict=True, with_state=False)
+    with pytest.raises(tok.PromptTooLong) as err:
+        plain.tokenize("move the pen into the box", np.zeros(embodiment.STATE_DIM))
+    assert "with the state" not in str(err.value) and "at most 4" in str(err.value)
+
+
 def test_tokenize_truncates_with_warning(model_path, caplog):
     tokenizer = tok.PromptTokenizer(model_path, max_len=12)
     state = np.zeros(embodiment.STATE_DIM)

@@ -352,6 +352,27 @@ def test_a_run_serves_with_its_own_state_inputs(tokenizer, tmp_path):
     assert loaded.metadata["hidden_cameras"] == ["front"]
 
 
+def test_a_run_trained_without_the_state_in_its_prompt_serves_without_it(tokenizer, tmp_path):
+    model = dataclasses.replace(support.MODEL, prompt_state=False, state_token=True)
+    base = support.train_config(tokenizer=tokenizer)
+    run = support.write_checkpoint(
+        tmp_path / "run", dataclasses.replace(base, model=model),
+        support.random_params(model), support.norm_stats(), step=1,
+    )  # fmt: skip
+    loaded = policies.load_policy(str(run))
+    prompt = loaded._input_transform.transform.tokenizer
+    assert prompt.with_state is False
+    ids_a, mask_a = prompt("move the pen", np.full(embodiment.STATE_DIM, -0.5, np.float32))
+    ids_b, _ = prompt("move the pen", np.full(embodiment.STATE_DIM, 0.5, np.float32))
+    np.testing.assert_array_equal(ids_a, ids_b)
+    # ... and the training loader's transform of the same config writes the same prompt.
+    from data_pipeline.transforms import load_prompt_tokenizer
+
+    train_prompt = load_prompt_tokenizer(tokenizer, model.max_token_len, with_state=False)
+    np.testing.assert_array_equal(train_prompt("move the pen", np.zeros(17))[0], ids_a)
+    assert mask_a.sum() < model.max_token_len
+
+
 def test_a_privileged_run_refuses_an_observation_without_its_positions(tokenizer, tmp_path):
     # A privileged-state run fed no positions would see zeros there and act as if blind;
     # a run trained without them never learned those dims, so positions sent to it change

@@ -137,6 +137,11 @@ class ModelConfig:
     # CPU-size models read the state through this token (experiments/RESULTS.md), and the
     # privileged-state diagnostic feeds object poses through the state's padding dims.
     state_token: bool = False
+    # π0.5's discretised state in the prompt ("..., State: {17 bins};"); False: the instruction
+    # alone, as π0's prompt, for a model that reads the state continuously (state_token or
+    # state_to_actions). The bins are ~70 of a CPU-size prompt's ~86 tokens, and the prefix is
+    # most of that model's compute (1.75x the steps/s at batch 128 on 2 cores without them).
+    prompt_state: bool = True
     # The padded state [A], projected to the action expert's width, added to every action
     # token (as π0 gives its action expert the state token in the suffix). The prefix's state
     # token reaches the action expert only through the VLM's attention, one key/value head of
@@ -187,6 +192,11 @@ class ModelConfig:
                     f"pano_aux_dim {self.pano_aux_dim} does not fit the state's padding "
                     f"({self.action_dim} - {embodiment.STATE_DIM})"
                 )
+        if not (self.prompt_state or self.state_token or self.state_to_actions):
+            raise ValueError(
+                "prompt_state=False needs state_token or state_to_actions: otherwise the model "
+                "never sees the state"
+            )
         if not (math.isfinite(self.base_loss_weight) and self.base_loss_weight > 0):
             raise ValueError(f"base_loss_weight must be > 0, got {self.base_loss_weight}")
         if not 0 < self.real_action_dim <= self.action_dim:

@@ -3,6 +3,9 @@
 The normalised state (in [-1, 1]) is discretised into 256 bins and written into the prompt
 ``"Task: {instruction}, State: {bins};\\nAction: "``, which is tokenised with a SentencePiece
 model (the PaliGemma tokenizer when the user has it) with BOS, right-padded to a fixed length.
+A tokenizer made ``with_state=False`` writes ``"Task: {instruction};\\nAction: "`` (π0's prompt
+holds no state): for models that read the state continuously, where the bins are ~70 of the
+prompt's tokens and most of a CPU-size model's prefix compute.
 Tokenisation belongs to the input transforms, not to the model, so this runs in numpy.
 
 A prompt longer than ``max_len`` tokens is truncated (training data), or refused with
@@ -45,8 +48,11 @@ def clean_instruction(instruction: str) -> str:
     return instruction.strip().replace("_", " ").replace("\n", " ")
 
 
-def format_prompt(instruction: str, state_bins: Sequence[int]) -> str:
-    """``"Task: {cleaned instruction}, State: {space separated ints};\\nAction: "``."""
+def format_prompt(instruction: str, state_bins: Sequence[int] | None) -> str:
+    """``"Task: {cleaned instruction}, State: {space separated ints};\\nAction: "``; with
+    ``state_bins`` None, ``"Task: {cleaned instruction};\\nAction: "``."""
+    if state_bins is None:
+        return f"Task: {clean_instruction(instruction)};\nAction: "
     state_text = " ".join(str(int(b)) for b in state_bins)
     return f"Task: {clean_instruction(instruction)}, State: {state_text};\nAction: "
 
@@ -59,11 +65,17 @@ class PromptTokenizer:
     """SentencePiece tokenizer of π0.5 prompts into fixed-length ids and masks.
 
     ``strict``: refuse prompts over ``max_len`` tokens (:class:`PromptTooLong`) instead of
-    truncating them.
+    truncating them. ``with_state``: write the discretised state into the prompt (π0.5); False
+    for the instruction alone (``ModelConfig.prompt_state``).
     """
 
     def __init__(
-        self, model_path: str | os.PathLike, max_len: int = DEFAULT_MAX_LEN, *, strict: bool = False
+        self,
+        model_path: str | os.PathLike,
+        max_len: int = DEFAULT_MAX_LEN,
+        *,
+        strict: bool = False,
+        with_state: bool = True,
     ):
         path = Path(model_path)
         if not path.is_file():
@@ -76,6 +88,7 @@ class PromptTokenizer:
         self.model_path = path
         self.max_len = max_len
         self.strict = strict
+        self.with_state = with_state
         self._warned = False
         self._sp = spm.SentencePieceProcessor(model_file=str(path))
         if self._sp.bos_id() < 0:
@@ -104,12 +117,14 @@ class PromptTokenizer:
             raise ValueError(
                 f"PromptTokenizer.tokenize: state must be [D]; got shape {state_normalized.shape}"
             )
-        prompt = format_prompt(instruction, discretize_state(state_normalized))
+        bins = discretize_state(state_normalized) if self.with_state else None
+        prompt = format_prompt(instruction, bins)
         tokens = self.encode(prompt)
         if len(tokens) > self.max_len:
             if self.strict:
+                with_what = " with the state" if self.with_state else ""
                 raise PromptTooLong(
-                    f"prompt is {len(tokens)} tokens with the state; the model takes at most "
+                    f"prompt is {len(tokens)} tokens{with_what}; the model takes at most "
                     f"{self.max_len}"
                 )
             if not self._warned:  # once per tokenizer: this runs per sample
