@@ -5,9 +5,11 @@
    robot's dual-fisheye path),
 2. fit a prompt vocabulary and the norm stats,
 3. train the CPU recipe (`cpu_pi05_move_pen`) with the privileged-state input: the object
-   positions in the robot frame beside the proprioceptive state. A vision policy needs more
-   training than ten CPU minutes allow (experiments/RESULTS.md); this one shows the learner,
-   the action path and the simulator working together in closed loop,
+   positions in the robot frame (in decimetres) beside the proprioceptive state, the odometry
+   hidden, and the instruction alone in the prompt (RESULTS.md's P31 at batch 32 and 3,000
+   steps). A vision policy needs more training than ten CPU minutes allow
+   (experiments/RESULTS.md); this one shows the learner, the action path and the simulator
+   working together in closed loop,
 4. evaluate it in closed loop in the plain-MuJoCo twin under the paper's protocol (15 trials
    over the three settings) and print the SCR / SR table; the stage plot, the rollout video
    and the JSON land in runs/demo/eval.
@@ -26,6 +28,18 @@ from data_pipeline import prompt_vocab, stats
 from experiments import collect, evaluate, train
 
 TASK = "move_pen"
+# The privileged control of experiments/RESULTS.md (P24's inputs, P31's prompt) at the demo's
+# size. Against the demo before it (positions in metres, odometry seen, the state's bins in the
+# prompt, batch 16), on the same 2-core VM: the first stage in 13 of 15 trials against 10,
+# SR 4 of 15 against 0, in 403 s (2026-12-25) against 356 (2026-12-24).
+RECIPE = (
+    "data.privileged_state=true",
+    "data.privileged_scale=0.1",  # positions in decimetres: the policy follows them (P9)
+    "data.hidden_state=base_x,base_y,base_theta",  # odometry hidden, as in P24's recipe
+    "model.prompt_state=false",  # the 17 bins are ~70 of the 86 prompt tokens ...
+    "model.max_token_len=24",  # ... and without them the step runs 1.75x as fast
+    "batch_size_per_device=32",
+)
 
 EXPLAIN = """\
 What the numbers mean: each trial is one uninterrupted closed-loop episode from a fresh
@@ -70,7 +84,7 @@ def main(argv=None) -> int:
     print(f"== 3/4 train the CPU recipe (privileged state) for {args.steps} steps", flush=True)
     rc = train.main(
         ["--config", f"cpu_pi05_{TASK}", "--no-progress", f"data.dataset={data}",
-         "data.privileged_state=true", "batch_size_per_device=16", f"num_train_steps={args.steps}",
+         *RECIPE, f"num_train_steps={args.steps}",
          f"optimizer.decay_steps={args.steps}", f"save_every={args.steps}", "log_every=500",
          f"checkpoint_dir={out / 'train'}", "overwrite=true", *args.override]
     )  # fmt: skip
