@@ -6,8 +6,8 @@
 2. fit a prompt vocabulary and the norm stats,
 3. train the CPU recipe (`cpu_pi05_move_pen`) with the privileged-state input: the object
    positions in the robot frame (in decimetres) beside the proprioceptive state, the odometry
-   hidden, and the instruction alone in the prompt (RESULTS.md's P31 at batch 32 and 3,000
-   steps). A vision policy needs more training than ten CPU minutes allow
+   hidden, and the instruction alone in the prompt (RESULTS.md's P31 recipe, here at batch 32
+   for 3,000 steps). A vision policy needs more training than ten CPU minutes allow
    (experiments/RESULTS.md); this one shows the learner, the action path and the simulator
    working together in closed loop,
 4. evaluate it in closed loop in the plain-MuJoCo twin under the paper's protocol (15 trials

@@ -210,7 +210,9 @@ def test_a_silent_arm_is_a_robot_fault(rig, server, tmp_path, capsys):
     def stop_the_arm_mid_run():
         # On the loop's first base motion, not on a clock: under CI load the rig's connect alone
         # can outlast any fixed delay, and an arm lost while connecting is a setup error (exit 1).
-        moving = lambda: any(cmd[0] != 0.0 for _, cmd in list(devices["base"].commands))  # noqa: E731
+        def moving():
+            return any(cmd[0] != 0.0 for _, cmd in list(devices["base"].commands))
+
         if wait_until(moving, timeout=30.0):
             devices["left"].stop()
 

@@ -365,11 +365,14 @@ def test_a_run_trained_without_the_state_in_its_prompt_serves_without_it(tokeniz
     ids_a, mask_a = prompt("move the pen", np.full(embodiment.STATE_DIM, -0.5, np.float32))
     ids_b, _ = prompt("move the pen", np.full(embodiment.STATE_DIM, 0.5, np.float32))
     np.testing.assert_array_equal(ids_a, ids_b)
-    # ... and the training loader's transform of the same config writes the same prompt.
+    # ... and the tokenizer training builds from the same model config writes the same prompt.
     from data_pipeline.transforms import load_prompt_tokenizer
 
-    train_prompt = load_prompt_tokenizer(tokenizer, model.max_token_len, with_state=False)
-    np.testing.assert_array_equal(train_prompt("move the pen", np.zeros(17))[0], ids_a)
+    train_prompt = load_prompt_tokenizer(
+        tokenizer, model.max_token_len, with_state=model.prompt_state
+    )
+    state = np.zeros(embodiment.STATE_DIM, np.float32)
+    np.testing.assert_array_equal(train_prompt("move the pen", state)[0], ids_a)
     assert mask_a.sum() < model.max_token_len
 
 
