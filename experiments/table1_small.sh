@@ -37,11 +37,13 @@ case "$TIER" in
   *) echo "TIER must be small or cpu, got $TIER" >&2; exit 2 ;;
 esac
 # IMAGE (local views' side), PANO_H (ERP height) and GRID (the panorama adapter's pooled
-# rows,cols) override the tier's; EXTRA adds overrides to every run (space-separated).
+# rows,cols) override the tier's; EXTRA adds overrides to every run (space-separated), and
+# COLLECT_ARGS flags to the collection (e.g. "--grasp-dwell 10").
 IMAGE=${IMAGE:-$tier_image}
 PANO_H=${PANO_H:-$tier_pano}
 GRID=${GRID:-$tier_grid}
 read -r -a extra_all <<<"${EXTRA:-}"
+read -r -a collect_args <<<"${COLLECT_ARGS:-}"
 mkdir -p "$D"
 T0=$(date +%s)
 step() { echo "### $(( $(date +%s) - T0 )) s: $*"; }
@@ -56,11 +58,11 @@ if [ -n "${DATA:-}" ]; then
 else
   noise=()
   if [ -n "$NOISE" ]; then noise=(--action-noise "$NOISE"); fi
-  step "collect $EPISODES Move Pen episodes at ${IMAGE}² / ERP ${PANO_H}, action noise '${NOISE}'"
+  step "collect $EPISODES Move Pen episodes at ${IMAGE}² / ERP ${PANO_H}, action noise '${NOISE}' ${COLLECT_ARGS:-}"
   # COLLECT_WORKERS processes run and render the attempts (the dataset does not depend on it:
   # 180 episodes took 65-97 s with 7 on a 16-core GPU host, 190 s in one); the card idles.
   JAX_PLATFORMS=cpu $PY -m experiments.collect --task move_pen --episodes "$EPISODES" \
-    --out "$D/data" --image-size "$IMAGE" --pano-height "$PANO_H" --seed 0 "${noise[@]}" \
+    --out "$D/data" --image-size "$IMAGE" --pano-height "$PANO_H" --seed 0 "${noise[@]}" "${collect_args[@]}" \
     --workers "${COLLECT_WORKERS:-$(( $(nproc) > 2 ? $(nproc) / 2 : 1 ))}" >"$D/collect.log" 2>&1 \
     || { tail -5 "$D/collect.log"; exit 1; }
   tail -6 "$D/collect.log"

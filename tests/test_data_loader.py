@@ -50,6 +50,7 @@ class Model:
     action_dim: int = 32
     max_token_len: int = 48
     pano_aux_dim: int = 0
+    prompt_state: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,6 +314,24 @@ def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp
     want = PromptTokenizer(model_path, 48).tokenize("please move pen to the left", state)
     got = tok("please move pen to the left", state)
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    # model.prompt_state=false: the loader's prompts are the instruction alone, what the served
+    # policy's tokenizer (with_state=False) writes for the same instruction.
+    short = Cfg(Data(dataset=str(dataset), tokenizer=str(model_path)), Model(prompt_state=False))
+    loader, _ = loader_for_training(short, 4)
+    ids, mask = (
+        next(loader)["observation"][k] for k in ("tokenized_prompt", "tokenized_prompt_mask")
+    )
+    loader.close()
+    instr = PromptTokenizer(model_path, 48, with_state=False)
+    options = {
+        side: instr.tokenize(f"please move pen to the {side}", state) for side in ("left", "right")
+    }
+    for row_ids, row_mask in zip(ids, mask):
+        assert any(
+            np.array_equal(row_ids, o[0]) and np.array_equal(row_mask, o[1])
+            for o in options.values()
+        )
+    assert mask.sum(axis=1).max() < batch["observation"]["tokenized_prompt_mask"].sum(axis=1).min()
     # Every data problem is one DatasetError naming the path and what to pass.
     with pytest.raises(DatasetError, match="data.dataset is empty"):
         loader_for_training(Cfg(Data(dataset="", tokenizer="")), 2)
