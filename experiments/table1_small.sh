@@ -62,7 +62,8 @@ else
   # COLLECT_WORKERS processes run and render the attempts (the dataset does not depend on it:
   # 180 episodes took 65-97 s with 7 on a 16-core GPU host, 190 s in one); the card idles.
   JAX_PLATFORMS=cpu $PY -m experiments.collect --task move_pen --episodes "$EPISODES" \
-    --out "$D/data" --image-size "$IMAGE" --pano-height "$PANO_H" --seed 0 "${noise[@]}" "${collect_args[@]}" \
+    --out "$D/data" --image-size "$IMAGE" --pano-height "$PANO_H" --seed 0 "${noise[@]}" \
+    "${collect_args[@]}" \
     --workers "${COLLECT_WORKERS:-$(( $(nproc) > 2 ? $(nproc) / 2 : 1 ))}" >"$D/collect.log" 2>&1 \
     || { tail -5 "$D/collect.log"; exit 1; }
   tail -6 "$D/collect.log"

@@ -323,14 +323,11 @@ def test_loader_for_training_reads_the_config_and_tokenizes_prompts(dataset, tmp
     )
     loader.close()
     instr = PromptTokenizer(model_path, 48, with_state=False)
-    options = {
-        side: instr.tokenize(f"please move pen to the {side}", state) for side in ("left", "right")
-    }
+    options = [
+        instr.tokenize(f"please move pen to the {side}", state) for side in ("left", "right")
+    ]
     for row_ids, row_mask in zip(ids, mask):
-        assert any(
-            np.array_equal(row_ids, o[0]) and np.array_equal(row_mask, o[1])
-            for o in options.values()
-        )
+        assert any(np.array_equal(row_ids, i) and np.array_equal(row_mask, m) for i, m in options)
     assert mask.sum(axis=1).max() < batch["observation"]["tokenized_prompt_mask"].sum(axis=1).min()
     # Every data problem is one DatasetError naming the path and what to pass.
     with pytest.raises(DatasetError, match="data.dataset is empty"):
