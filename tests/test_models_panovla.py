@@ -313,3 +313,67 @@ def test_resize_with_pad_keeps_aspect():
     out = panovla.resize_with_pad(img, 28, 28)
     assert out.shape == (1, 28, 28, 3)
     assert float(out[0, 0, 0, 0]) == -1.0 and float(out[0, 14, 14, 0]) == 1.0
+
+
+@pytest.mark.parametrize("method", ["pi05_pano", "pi05_stacked_pano"])
+def test_the_panorama_image_at_its_own_size_keeps_its_pixels(method):
+    """pano_image_size: the image routes read the panorama at the pixels PanoVLA's encoder gets
+    (a comparison at equal panorama pixels), not squeezed into a local view's size."""
+    base = dataclasses.replace(TINY, method=method, siglip_variant="kp6x8d1")
+    rows, cols = base.pano_size
+    cfg = dataclasses.replace(base, pano_image_size=(rows, cols))
+    model = PanoVLAModel(cfg)
+    params = model.init(jax.random.key(0), batch_size=2)
+    obs = cfg.fake_observation(2)
+    groups = model.module.apply({"params": params}, obs, method=lambda m, o: m._prefix_images(o))
+    local, pano = groups
+    assert local[0].shape[1] == len(embodiment.LOCAL_CAMERAS)
+    assert pano[0].shape == (2, 1, rows, cols, 3)
+    if method == "pi05_pano":  # the ERP itself, every pixel, no padding
+        np.testing.assert_allclose(np.asarray(pano[0][:, 0]), np.asarray(obs.pano), atol=1e-6)
+    else:  # three views of a third of the width each, side by side
+        image = np.asarray(pano[0][:, 0])
+        width = 3 * (cols // 3)
+        left = (cols - width) // 2
+        assert np.all(image[:, :, :left] == -1.0) and np.all(image[:, :, left + width :] == -1.0)
+        assert np.mean(image[:, :, left : left + width] == -1.0) < 0.5
+    # The prefix has as many tokens as at the default size (K per image), and the panorama
+    # reaches the actions through the image of its own size.
+    tokens, mask = model.module.apply({"params": params}, obs, method=lambda m, o: m.embed_views(o))
+    default = PanoVLAModel(base)
+    d_params = {"params": default.init(jax.random.key(0), batch_size=2)}
+    d_tokens, _ = default.module.apply(d_params, obs, method=lambda m, o: m.embed_views(o))
+    assert tokens.shape == d_tokens.shape and mask.shape == tokens.shape[:2]
+    params = _perturbed(params)
+    sample = jax.jit(model.sample_actions)
+    a = np.asarray(sample(params, jax.random.key(4), obs))
+    b = np.asarray(sample(params, jax.random.key(4), obs.replace(pano=-obs.pano)))
+    assert np.abs(a - b).max() > 1e-4
+    # Saved and read back as a run's config is.
+    from panovla_jax.training.config import TrainConfig
+
+    run = dataclasses.replace(configs.get_config("debug_pi05"), model=cfg)
+    assert TrainConfig.from_json(run.to_json()).model.pano_image_size == (rows, cols)
+
+
+def test_pano_image_size_is_refused_where_it_cannot_apply():
+    with pytest.raises(ValueError, match="image routes"):
+        ModelConfig(method="panovla", pano_image_size=(64, 128))
+    with pytest.raises(ValueError, match="position embedding"):
+        ModelConfig(method="pi05_pano", siglip_variant="tiny/14", pano_image_size=(64, 128))
+    ModelConfig(method="pi05_pano", siglip_variant="tiny/14", pano_image_size=(224, 224))
+
+
+def test_the_flop_count_reads_the_panorama_image_at_its_own_size():
+    from panovla_jax.models import flops
+
+    base = dataclasses.replace(TINY, method="pi05_pano", siglip_variant="kp6x8d1")
+    (h, w), (rows, cols) = base.image_size, base.pano_size
+    wide = dataclasses.replace(base, pano_image_size=(rows, cols))
+    local = flops.count(dataclasses.replace(base, method="pi05")).detail["siglip"]
+    per_view = local / len(embodiment.LOCAL_CAMERAS)
+    # A keypoint encoder's cost is per pixel: the panorama image costs its pixels' share.
+    pano = flops.count(wide).detail["siglip"] - local
+    assert flops.count(base).detail["siglip"] - local == pytest.approx(per_view)
+    assert pano > per_view * (rows * cols) / (h * w) * 0.9
+    assert flops.count(wide).tokens == flops.count(base).tokens

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 from panovla_jax.models import gemma, keypoint_encoder, siglip
-from panovla_jax.models.panovla import ModelConfig
+from panovla_jax.models.panovla import IMAGE_ROUTES, ModelConfig
 
 
 def _expert_layer_params(cfg: gemma.GemmaConfig, adarms_cond: int = 0) -> int:
@@ -40,9 +40,12 @@ class FlopCount:
     tokens: dict  # tokens per block: prefix, pano, action
 
 
-def _image_encoder_forward(cfg: ModelConfig, vlm_width: int) -> tuple[float, int]:
-    """(forward FLOPs of one local view through the image encoder and its head, its tokens)."""
-    h, w = cfg.image_size
+def _image_encoder_forward(
+    cfg: ModelConfig, vlm_width: int, size: tuple[int, int] | None = None
+) -> tuple[float, int]:
+    """(forward FLOPs of one image through the image encoder and its head, its tokens); the
+    image is a local view's size unless ``size`` (rows, cols) says otherwise."""
+    h, w = size or cfg.image_size
     if keypoint_encoder.is_variant(cfg.siglip_variant):
         k, c, depth, _ = keypoint_encoder.decode_variant(cfg.siglip_variant)
         hidden = keypoint_encoder.Module.hidden
@@ -76,6 +79,10 @@ def count(
     prompt = cfg.max_token_len if prompt_tokens is None else prompt_tokens
     per_image, img_tokens = _image_encoder_forward(cfg, experts[0].width)
     siglip_fwd = num_images * per_image
+    if cfg.pano_image_size and cfg.pano_route in IMAGE_ROUTES and num_images:
+        # The panorama's image at its own size: the same token count, other pixels.
+        siglip_fwd += _image_encoder_forward(cfg, experts[0].width, cfg.pano_image_size)[0]
+        siglip_fwd -= per_image
     if cfg.pano_features == "siglip":  # the local-view encoder also encodes the ERP's halves
         siglip_fwd += 2 * per_image
     t_prefix = num_images * img_tokens + prompt + int(cfg.state_token)

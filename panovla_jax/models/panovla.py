@@ -75,6 +75,13 @@ class ModelConfig:
     action_horizon: int = 32  # H: actions per predicted chunk
     max_token_len: int = 200  # prompt length L
     image_size: tuple[int, int] = (224, 224)  # SigLIP input (rows, cols)
+    # The panorama's own image size on the image routes (rows, cols), encoded by the same
+    # encoder in a pass of its own; None: image_size, as the paper's baselines feed it. For a
+    # comparison at equal panorama pixels: a 64x128 ERP squeezed into a 56² image keeps 28x56 of
+    # them, while PanoVLA's encoder reads all 64x128. "extra_image" resizes the ERP with padding
+    # to it; "stacked_image" renders each of its three views at (rows, cols // 3). Needs an
+    # encoder that takes any size with the same token count (a keypoint encoder).
+    pano_image_size: tuple[int, int] | None = None
     pano_size: tuple[int, int] = (256, 512)  # ERP input (rows, cols = 2 * rows)
     pano_token_grid: tuple[int, int] = (8, 16)  # adapter's pooled grid: N_p = rows * cols
     adapter_hidden: int = 1024  # hidden width of the token adapter MLP
@@ -199,6 +206,28 @@ class ModelConfig:
             )
         if not (math.isfinite(self.base_loss_weight) and self.base_loss_weight > 0):
             raise ValueError(f"base_loss_weight must be > 0, got {self.base_loss_weight}")
+        if self.pano_image_size is not None:
+            if self.pano_route not in IMAGE_ROUTES:
+                raise ValueError(
+                    f"pano_image_size is for the image routes {IMAGE_ROUTES}; {self.method} "
+                    f"takes the panorama by {self.pano_route!r}"
+                )
+            if len(self.pano_image_size) != 2 or min(self.pano_image_size) < 1:
+                raise ValueError(
+                    f"pano_image_size must be (rows, cols) >= 1, got {self.pano_image_size}"
+                )
+            if self.pano_route == "stacked_image" and self.pano_image_size[1] < 3:
+                raise ValueError(
+                    f"pano_image_size {self.pano_image_size}: the stacked views need cols >= 3"
+                )
+            if tuple(self.pano_image_size) != tuple(self.image_size) and not (
+                keypoint_encoder.is_variant(self.siglip_variant)
+            ):
+                raise ValueError(
+                    f"pano_image_size {self.pano_image_size} differs from image_size "
+                    f"{self.image_size}: SigLIP {self.siglip_variant!r} has a position embedding "
+                    "of one size; use a keypoint encoder (siglip_variant 'kp...')"
+                )
         if not 0 < self.real_action_dim <= self.action_dim:
             raise ValueError(
                 f"real_action_dim {self.real_action_dim} must be in 1..action_dim "
@@ -351,29 +380,42 @@ class PanoVLA(nn.Module):
         tokens, _ = self.PaliGemma.img(images.reshape(b * n, *images.shape[2:]))
         return tokens.reshape(b, n, *tokens.shape[1:])
 
-    def _prefix_images(self, obs: Observation) -> tuple[jax.Array, jax.Array]:
-        """Images the VLM sees and their masks: [b, n, v, w, 3], [b, n]."""
+    def _prefix_images(self, obs: Observation) -> list[tuple[jax.Array, jax.Array]]:
+        """Images the VLM sees and their masks, in groups of one size: [([b, n, v, w, 3],
+        [b, n]), ...]; the local views, and the panorama image (with them where it has their
+        size, else in a group of its own at pano_image_size)."""
         cfg = self.config
         images = [obs.images[c] for c in embodiment.LOCAL_CAMERAS]
         masks = [obs.image_masks[c] for c in embodiment.LOCAL_CAMERAS]
-        if cfg.pano_route == "extra_image":
-            images.append(resize_with_pad(obs.pano, *cfg.image_size))
-            masks.append(obs.pano_mask)
-        elif cfg.pano_route == "stacked_image":
-            view_h, view_w = cfg.image_size
-            stacked = jax.vmap(lambda e: spherical.stacked_pano(e, view_h, view_w, xp=jnp))(
-                obs.pano
-            )
-            images.append(resize_with_pad(stacked, *cfg.image_size))
-            masks.append(obs.pano_mask)
-        return jnp.stack(images, axis=1), jnp.stack(masks, axis=1)
+        groups = []
+        if cfg.pano_route in IMAGE_ROUTES:
+            out_h, out_w = cfg.pano_image_size or cfg.image_size
+            if cfg.pano_route == "extra_image":
+                pano = resize_with_pad(obs.pano, out_h, out_w)
+            else:
+                # Views at the image's size keep the baseline's layout (three square views in
+                # one square image); with a size of its own each view is a third of its width.
+                view_h, view_w = (out_h, out_w // 3) if cfg.pano_image_size else (out_h, out_w)
+                stacked = jax.vmap(lambda e: spherical.stacked_pano(e, view_h, view_w, xp=jnp))(
+                    obs.pano
+                )
+                pano = resize_with_pad(stacked, out_h, out_w)
+            if (out_h, out_w) == tuple(cfg.image_size):
+                images.append(pano)
+                masks.append(obs.pano_mask)
+            else:
+                groups.append((pano[:, None], obs.pano_mask[:, None]))
+        return [(jnp.stack(images, axis=1), jnp.stack(masks, axis=1)), *groups]
 
     def embed_views(self, obs: Observation):
         """→ the VLM's image tokens [b, n·t_img, d_vlm] and their mask [b, n·t_img]."""
-        images, image_masks = self._prefix_images(obs)
-        img_tokens = self._siglip(images)  # [b, n, t_img, d]
-        b, n, t_img, d = img_tokens.shape
-        return img_tokens.reshape(b, n * t_img, d), jnp.repeat(image_masks, t_img, axis=1)
+        tokens, masks = [], []
+        for images, image_masks in self._prefix_images(obs):
+            img_tokens = self._siglip(images)  # [b, n, t_img, d]
+            b, n, t_img, d = img_tokens.shape
+            tokens.append(img_tokens.reshape(b, n * t_img, d))
+            masks.append(jnp.repeat(image_masks, t_img, axis=1))
+        return jnp.concatenate(tokens, axis=1), jnp.concatenate(masks, axis=1)
 
     def embed_context(self, obs: Observation):
         """Everything the action expert reads, embedded: (prefix, pano, state, estimate):

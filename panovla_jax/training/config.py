@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 
 from panovla_jax import embodiment
@@ -155,7 +156,9 @@ def _from_dict(cls, data: dict):
     kwargs = {}
     for name in names & set(data):
         v, tp = data[name], hints[name]
-        if dataclasses.is_dataclass(tp):
+        if typing.get_origin(tp) in (typing.Union, types.UnionType):  # X | None: as X
+            tp = next(a for a in typing.get_args(tp) if a is not type(None))
+        if dataclasses.is_dataclass(tp) and v is not None:
             v = _from_dict(tp, v)
         elif typing.get_origin(tp) is tuple and v is not None:
             v = tuple(v)
