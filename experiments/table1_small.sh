@@ -18,6 +18,14 @@
 #   TIER=cpu PANO_H=64 GRID=8,16 bash ...       (the CPU recipe with a 64x128 ERP)
 #   METHODS="panovla_pre early=panovla_pre" EXTRA_early="data.early_frames=4 data.early_repeat=20"
 #                                               (NAME=METHOD: METHOD's run with EXTRA_NAME added)
+#   The image recipe of RESULTS.md's G8 (one call per training seed on an H100/H200), on the
+#   encoder experiments/keypoint_encoder.sh saves:
+#   TIER=cpu IMAGE=56 PANO_H=64 GRID=8,16 EPISODES=180 NOISE= STEPS=16000 SAVE_EVERY=2000 \
+#     METHODS="pi05 panovla_pre" EXTRA="model.siglip_variant=kp64x32d1-relu image_encoder=KP \
+#     model.prompt_state=false model.max_token_len=24 data.early_frames=4 data.early_repeat=20"
+#   and the image-route baselines at PanoVLA's panorama pixels (64x128; three 52x52 views):
+#     METHODS="pi05_pano pi05_stacked_pano" EXTRA_pi05_pano="model.pano_image_size=64,128" \
+#     EXTRA_pi05_stacked_pano="model.pano_image_size=52,156"
 set -uo pipefail
 D=${1:-runs/table1_small}
 TIER=${TIER:-small}
