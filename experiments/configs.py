@@ -141,6 +141,55 @@ def _small(method: str, task: str | None = None) -> TrainConfig:
     )
 
 
+# The `kp` tier: the image recipe that completes Move Pen (experiments/RESULTS.md, G8): the CPU
+# model at 56² local views read by the pretrained keypoint encoder, the paper's 8x16 panorama
+# grid on a 64x128 ERP, the instruction-only prompt, the first decision weighted. 16,000 steps
+# take 3-6 minutes on one H100/H200; on the 2-core CPU about 1 s a step.
+KP_MODEL = dataclasses.replace(
+    CPU_MODEL,
+    siglip_variant="kp64x32d1-relu",
+    image_size=(56, 56),
+    pano_size=(64, 128),
+    pano_token_grid=(8, 16),
+    # The state reaches the model by its token and the action tokens; without the 17 bins the
+    # prompt is the instruction alone (<= 24 tokens), the prefix's cost a fraction of it.
+    prompt_state=False,
+    max_token_len=24,
+)
+# The image-route baselines read the panorama at PanoVLA's pixels (64x128 = 8,192): the ERP
+# whole, or three 52x52 stacked views (8,112); squeezed into a 56² image they kept 28x56.
+KP_PANO_IMAGE = {"pi05_pano": (64, 128), "pi05_stacked_pano": (52, 156)}
+
+
+def _kp(method: str, task: str | None = None) -> TrainConfig:
+    """The `kp` tier (KP_MODEL) on one GPU; its local-view encoder is the one
+    experiments/keypoint_encoder.sh saves (``image_encoder=``, trained on), its panorama encoder
+    (panovla) the one experiments.pretrain_pano saves (``pano_encoder=``, frozen)."""
+    return TrainConfig(
+        name=f"kp_{method}" if task is None else f"kp_{method}_{task}",
+        model=dataclasses.replace(
+            KP_MODEL, method=method, pano_image_size=KP_PANO_IMAGE.get(method)
+        ),
+        data=DataConfig(
+            dataset=f"data/{task}" if task else "",
+            num_workers=4,
+            augment=False,
+            # Move Pen's turn at frame 0 is about 1 in 190 of an episode's frames; weighted
+            # alike, no seed's panorama steered it (RESULTS.md, G5/G6), x20 two of three did.
+            early_frames=4,
+            early_repeat=20,
+        ),
+        optimizer=OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=16_000),
+        batch_size_per_device=32,
+        num_train_steps=16_000,
+        save_every=2_000,
+        log_every=500,
+        image_encoder="runs/keypoint_encoder/encoder",
+        frozen=("pano_encoder",) if method == "panovla" else (),
+        frozen_dtype="",
+    )
+
+
 def _full(
     method: str, task: str | None = None, pano_size: str = "100m", name: str | None = None
 ) -> TrainConfig:
@@ -162,10 +211,12 @@ def _build_registry() -> dict[str, typing.Callable[[], TrainConfig]]:
         reg[m] = lambda m=m: _full(m)
         reg[f"cpu_{m}"] = lambda m=m: _cpu(m)
         reg[f"small_{m}"] = lambda m=m: _small(m)
+        reg[f"kp_{m}"] = lambda m=m: _kp(m)
         for t in TASKS:
             reg[f"{m}_{t}"] = lambda m=m, t=t: _full(m, t)
             reg[f"cpu_{m}_{t}"] = lambda m=m, t=t: _cpu(m, t)
             reg[f"small_{m}_{t}"] = lambda m=m, t=t: _small(m, t)
+            reg[f"kp_{m}_{t}"] = lambda m=m, t=t: _kp(m, t)
     for m in ("panovla", "panovla_siglip"):
         for size in PANO_EXPERT_SIZES:
             for t in TASKS:

@@ -7,25 +7,24 @@
 # `priv` is the privileged-state pi05 (object positions in the state's padding): the check that
 # the learner itself works. `panovla_pre` is PanoVLA with the paper's panorama encoder recipe:
 # pretrained on these episodes' ERP segmentation and depth (experiments.pretrain_pano,
-# PRETRAIN_STEPS steps) and frozen; its training starts once the pretraining is done. TIER picks the recipe: `small` (≈ 6-9 M parameters, 56² local
-# views, 64×128 ERP) or `cpu` (the 2-core CPU recipe, 28² views, 16×32 ERP, here for more steps
-# than a CPU gives). With PACK=DIR each run directory (assets, latest checkpoint) is packed into
-# DIR/<method>.tar.gz, one file per method, to bring back from a machine that keeps no disk
-# (without the optimizer moments: what evaluation and serving read).
+# PRETRAIN_STEPS steps) and frozen; its training starts once the pretraining is done. TIER
+# picks the recipe: `small` (≈ 6-9 M parameters, 56² local views, 64×128 ERP), `cpu` (the
+# 2-core CPU recipe, 28² views, 16×32 ERP, here for more steps than a CPU gives) or `kp`
+# (experiments/configs.py's kp tier: the CPU model on a pretrained keypoint encoder at 56²,
+# 64×128 ERP, the first frames weighted). With PACK=DIR each run directory (assets, latest
+# checkpoint) is packed into DIR/<method>.tar.gz, one file per method, to bring back from a
+# machine that keeps no disk (without the optimizer moments: what evaluation and serving read).
 #
 #   bash experiments/table1_small.sh [OUT_DIR]
 #   TIER=cpu STEPS=12000 EVAL=0 PACK=$OUT METHODS="priv panovla" bash ... /tmp/t1
 #   TIER=cpu PANO_H=64 GRID=8,16 bash ...       (the CPU recipe with a 64x128 ERP)
 #   METHODS="panovla_pre early=panovla_pre" EXTRA_early="data.early_frames=4 data.early_repeat=20"
 #                                               (NAME=METHOD: METHOD's run with EXTRA_NAME added)
-#   The image recipe of RESULTS.md's G8 (one call per training seed on an H100/H200), on the
-#   encoder experiments/keypoint_encoder.sh saves:
-#   TIER=cpu IMAGE=56 PANO_H=64 GRID=8,16 EPISODES=180 NOISE= STEPS=16000 SAVE_EVERY=2000 \
-#     METHODS="pi05 panovla_pre" EXTRA="model.siglip_variant=kp64x32d1-relu image_encoder=KP \
-#     model.prompt_state=false model.max_token_len=24 data.early_frames=4 data.early_repeat=20"
-#   and the image-route baselines at PanoVLA's panorama pixels (64x128; three 52x52 views):
-#     METHODS="pi05_pano pi05_stacked_pano" EXTRA_pi05_pano="model.pano_image_size=64,128" \
-#     EXTRA_pi05_stacked_pano="model.pano_image_size=52,156"
+#   TIER=kp EPISODES=180 NOISE= STEPS=16000 METHODS="pi05 panovla_pre pi05_pano pi05_stacked_pano" \
+#     EXTRA="image_encoder=$PWD/runs/keypoint_encoder/encoder" bash ...
+#                                               (the image recipe of RESULTS.md's G8, on the encoder
+#                                               experiments/keypoint_encoder.sh saves; two methods
+#                                               a call, one training seed each, on an H100/H200)
 set -uo pipefail
 D=${1:-runs/table1_small}
 TIER=${TIER:-small}
@@ -42,7 +41,8 @@ PY=${PY:-python3}
 case "$TIER" in
   small) tier_image=56 tier_pano=64 tier_grid=8,16 tier_encoder=small ;;
   cpu) tier_image=28 tier_pano=16 tier_grid=2,4 tier_encoder=tiny ;;
-  *) echo "TIER must be small or cpu, got $TIER" >&2; exit 2 ;;
+  kp) tier_image=56 tier_pano=64 tier_grid=8,16 tier_encoder=tiny ;;
+  *) echo "TIER must be small, cpu or kp, got $TIER" >&2; exit 2 ;;
 esac
 # IMAGE (local views' side), PANO_H (ERP height) and GRID (the panorama adapter's pooled
 # rows,cols) override the tier's; EXTRA adds overrides to every run (space-separated), and

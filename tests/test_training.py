@@ -144,6 +144,25 @@ def test_every_registered_config_resolves():
         assert cfg.model.method in name or name.startswith("debug")
 
 
+def test_the_kp_tier_gives_every_method_the_same_panorama_pixels():
+    """The kp tier is the four-method comparison at equal panorama pixels (RESULTS.md, point 4):
+    the image-route baselines get the panorama as an image of its own, not a 56² letterbox."""
+    erp = configs.get_config("kp_panovla_move_pen").model.pano_size
+    for method in ("pi05_pano", "pi05_stacked_pano"):
+        cfg = configs.get_config(f"kp_{method}_move_pen")
+        rows, cols = cfg.model.pano_image_size
+        assert cfg.model.pano_size == erp
+        assert abs(rows * cols - erp[0] * erp[1]) <= 0.015 * erp[0] * erp[1]
+        if method == "pi05_stacked_pano":
+            assert cols // 3 == rows  # three square views, as the paper's stacked baseline
+        assert TrainConfig.from_json(cfg.to_json()) == cfg
+    for method in ("pi05", "panovla"):
+        cfg = configs.get_config(f"kp_{method}_move_pen")
+        assert cfg.model.pano_image_size is None
+        assert (cfg.data.early_frames, cfg.data.early_repeat) == (4, 20)
+        assert cfg.model.siglip_variant.startswith("kp") and cfg.image_encoder
+
+
 SHARDING_SCRIPT = textwrap.dedent(
     """
     import dataclasses, json, jax, numpy as np
