@@ -215,6 +215,19 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"config error: {e}", file=sys.stderr)
         return 2
+    # Pretrained encoders named but absent: one line now, not a traceback after the data loads.
+    for field, maker in (
+        (
+            "image_encoder",
+            "experiments/keypoint_encoder.sh or experiments.probe_views --save-encoder",
+        ),
+        ("pano_encoder", "experiments.pretrain_pano"),
+    ):
+        path = getattr(cfg, field)
+        if path and not (Path(path) / "encoder.json").is_file():
+            print(f"config error: {field}={path}: no encoder.json there; make one with {maker}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
     if args.multihost:
         jax.distributed.initialize()
     try:

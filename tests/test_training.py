@@ -119,6 +119,11 @@ def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
         (["--config", "debug", "seed"], "not of the form field=value"),
         (["--config", "debug", "data.hidden_cameras=wrist"], "['wrist'] are not among the names"),
         (["--config", "debug", "data.hidden_state=odometry"], "['odometry'] are not among"),
+        (
+            ["--config", "kp_pi05_move_pen", "image_encoder=/no/kp"],
+            "image_encoder=/no/kp: no encoder",
+        ),
+        (["--config", "debug", "pano_encoder=/no/pano"], "pano_encoder=/no/pano: no encoder.json"),
     ],
 )
 def test_config_errors_are_messages_not_tracebacks(argv, message, capsys):
