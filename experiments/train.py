@@ -225,8 +225,8 @@ def main(argv=None) -> int:
     ):
         path = getattr(cfg, field)
         if path and not (Path(path) / "encoder.json").is_file():
-            print(f"config error: {field}={path}: no encoder.json there; make one with {maker}",
-                  file=sys.stderr)  # fmt: skip
+            message = f"{field}={path}: no encoder.json there; make one with {maker}"
+            print(f"config error: {message}", file=sys.stderr)
             return 2
     if args.multihost:
         jax.distributed.initialize()

@@ -10,8 +10,9 @@ import pytest
 
 from experiments import configs
 from panovla_jax import embodiment
-from panovla_jax.models import panovla
+from panovla_jax.models import flops, panovla
 from panovla_jax.models.panovla import METHODS, ModelConfig, PanoVLAModel
+from panovla_jax.training.config import TrainConfig
 from panovla_jax.training.synthetic import SyntheticSource
 
 TINY = configs.TINY_MODEL
@@ -350,8 +351,6 @@ def test_the_panorama_image_at_its_own_size_keeps_its_pixels(method):
     b = np.asarray(sample(params, jax.random.key(4), obs.replace(pano=-obs.pano)))
     assert np.abs(a - b).max() > 1e-4
     # Saved and read back as a run's config is.
-    from panovla_jax.training.config import TrainConfig
-
     run = dataclasses.replace(configs.get_config("debug_pi05"), model=cfg)
     assert TrainConfig.from_json(run.to_json()).model.pano_image_size == (rows, cols)
 
@@ -365,8 +364,6 @@ def test_pano_image_size_is_refused_where_it_cannot_apply():
 
 
 def test_the_flop_count_reads_the_panorama_image_at_its_own_size():
-    from panovla_jax.models import flops
-
     base = dataclasses.replace(TINY, method="pi05_pano", siglip_variant="kp6x8d1")
     (h, w), (rows, cols) = base.image_size, base.pano_size
     wide = dataclasses.replace(base, pano_image_size=(rows, cols))

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 from panovla_jax.models import gemma, keypoint_encoder, siglip
-from panovla_jax.models.panovla import IMAGE_ROUTES, ModelConfig
+from panovla_jax.models.panovla import ModelConfig
 
 
 def _expert_layer_params(cfg: gemma.GemmaConfig, adarms_cond: int = 0) -> int:
@@ -79,10 +79,10 @@ def count(
     prompt = cfg.max_token_len if prompt_tokens is None else prompt_tokens
     per_image, img_tokens = _image_encoder_forward(cfg, experts[0].width)
     siglip_fwd = num_images * per_image
-    if cfg.pano_image_size and cfg.pano_route in IMAGE_ROUTES and num_images:
+    if cfg.pano_image_size and num_images:  # (set on the image routes only: ModelConfig)
         # The panorama's image at its own size: the same token count, other pixels.
-        siglip_fwd += _image_encoder_forward(cfg, experts[0].width, cfg.pano_image_size)[0]
-        siglip_fwd -= per_image
+        pano_fwd, _ = _image_encoder_forward(cfg, experts[0].width, cfg.pano_image_size)
+        siglip_fwd += pano_fwd - per_image
     if cfg.pano_features == "siglip":  # the local-view encoder also encodes the ERP's halves
         siglip_fwd += 2 * per_image
     t_prefix = num_images * img_tokens + prompt + int(cfg.state_token)
