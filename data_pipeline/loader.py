@@ -3,7 +3,8 @@
 Pipeline (grain ``MapDataset``, so every position is addressable and resumable):
 
     FrameSource (random access over all shards)
-      → [early-frame repeats]             optional: each episode's first frames several times
+      → [frame repeats]                   optional: each episode's first frames, and those
+                                          around each gripper close, several times
       → shuffle(seed)                     global permutation, a different one each epoch
       → [shard_index::shard_count]        this JAX process's slice of every epoch
       → repeat(num_epochs)
@@ -50,6 +51,7 @@ from data_pipeline.transforms import (
     load_norm_stats,
     load_prompt_tokenizer,
 )
+from panovla_jax import embodiment
 
 TOKENIZER_NAME = "tokenizer.model"  # default SentencePiece model file beside a dataset
 
@@ -91,6 +93,10 @@ class FrameSource:
         """The dataset's episodes ("start", "length", ...), in record order."""
         return self._episodes
 
+    def actions(self) -> np.ndarray:
+        """Every frame's absolute action [N, 17], in record order (no image is decoded)."""
+        return self._dataset.lowdim()["action"]
+
     def __len__(self) -> int:
         return self._dataset.num_frames
 
@@ -123,26 +129,57 @@ class FrameSource:
         return f"FrameSource({self._dataset.root}, horizon={self._horizon})"
 
 
-class RepeatEarlyFrames:
-    """A FrameSource whose episodes' first ``frames`` frames each appear ``repeat`` times.
+def early_frame_indices(episodes: list[dict], frames: int) -> np.ndarray:
+    """Global record indices of each episode's first ``frames`` frames, [<= E * frames]."""
+    return np.asarray(
+        [ep["start"] + i for ep in episodes for i in range(min(frames, ep["length"]))], np.int64
+    )
 
-    Why: a policy's first decision (Move Pen: which way to turn) is made in a few frames per
-    episode; after them the state's heading gives the answer away, so in a uniform sample the
-    loss barely asks for it. Index i < len(source) is source frame i; the rest are the repeats,
-    in a fixed order (the shuffle after this mixes them).
+
+def close_frame_indices(episodes: list[dict], actions: np.ndarray, half: int) -> np.ndarray:
+    """Global record indices of the frames within ``half`` of a gripper closing, [n].
+
+    actions: [N, 17] absolute, all frames in record order. A close is a frame whose command for
+    either gripper is closed (>= 0.5) where the frame before it was open; the window is
+    [close - half, close + half], cut to its episode. Each frame is listed once.
+    """
+    grip = np.asarray(actions)[:, embodiment.ACTION.gripper] >= 0.5  # [N, 2]
+    picked = np.zeros(len(grip), bool)
+    for ep in episodes:
+        a, n = ep["start"], ep["length"]
+        g = grip[a : a + n]
+        closes = np.nonzero((g[1:] & ~g[:-1]).any(axis=1))[0] + 1  # frame within the episode
+        for c in closes:
+            picked[a + max(0, c - half) : a + min(n, c + half + 1)] = True
+    return np.nonzero(picked)[0].astype(np.int64)
+
+
+class RepeatFrames:
+    """A FrameSource in which chosen frames each appear ``repeat`` times per epoch.
+
+    Why: a policy's few decisive frames are a small share of a uniform sample. Move Pen's turn
+    is each episode's first frames (after them the state's heading gives the answer away), and
+    its grasp is the frames around the gripper's close (a policy whose descent lags its close
+    grasps the air). Index i < len(source) is source frame i; the rest are the repeats, in a
+    fixed order (the shuffle after this mixes them). ``selections``: (name, global indices,
+    repeat) triples; a frame in two selections gets both repeats.
     """
 
-    def __init__(self, source: FrameSource, frames: int, repeat: int):
-        if frames < 1 or repeat < 2:
-            raise ValueError(
-                f"early frames need frames >= 1 and repeat >= 2, got {frames}, {repeat}"
-            )
+    def __init__(self, source: FrameSource, selections: list[tuple[str, np.ndarray, int]]):
+        extra = []
+        for name, index, repeat in selections:
+            if repeat < 2 or len(index) == 0:
+                raise ValueError(
+                    f"{name} frames need at least one frame and repeat >= 2, got "
+                    f"{len(index)} frame(s) and repeat {repeat}"
+                )
+            extra.append(np.repeat(np.asarray(index, np.int64), repeat - 1))
         self._source = source
-        early = [
-            ep["start"] + i for ep in source.episodes for i in range(min(frames, ep["length"]))
-        ]
-        extra = np.repeat(np.asarray(early, np.int64), repeat - 1)
-        self._index = np.concatenate([np.arange(len(source), dtype=np.int64), extra])
+        self._index = np.concatenate([np.arange(len(source), dtype=np.int64), *extra])
+
+    @property
+    def episodes(self) -> list[dict]:
+        return self._source.episodes
 
     def __len__(self) -> int:
         return len(self._index)
@@ -151,7 +188,7 @@ class RepeatEarlyFrames:
         return self._source[int(self._index[int(index)])]
 
     def __repr__(self) -> str:
-        return f"RepeatEarlyFrames({self._source!r}, {len(self)} records)"
+        return f"RepeatFrames({self._source!r}, {len(self)} records)"
 
 
 def _decode_reductions(ds: Dataset, image_size, pano_size) -> dict[str, int]:
@@ -294,6 +331,8 @@ def make_loader(
     privileged: bool = False,
     early_frames: int = 0,
     early_repeat: int = 1,
+    close_frames: int = 0,
+    close_repeat: int = 1,
     pano_target: bool = False,
     hidden_state: tuple[str, ...] = (),
     privileged_scale: float = 1.0,
@@ -309,7 +348,9 @@ def make_loader(
     bookkeeping (evaluation, debugging); the model ignores it. privileged feeds each frame's
     PRIVILEGED_EXTRA into the state's padding (the learning diagnostic; simulated data only).
     early_frames/early_repeat: each episode's first early_frames frames appear early_repeat
-    times per epoch (`RepeatEarlyFrames`; 0 / 1: every frame once). pano_target adds
+    times per epoch (`RepeatFrames`; 0 / 1: every frame once). close_frames/close_repeat: the
+    frames within close_frames of each gripper close (`close_frame_indices`) appear
+    close_repeat times. pano_target adds
     batch["pano_target"] = the same extra [B, p] (ModelConfig.pano_aux_dim's target).
     hidden_state: state dim names the model never sees (InputTransform.hidden_state).
     privileged_scale: metres per input unit of the privileged positions.
@@ -351,8 +392,16 @@ def make_loader(
         privileged=privileged,
         pano_target=pano_target,
     )
+    selections = []
     if early_frames > 0 and early_repeat > 1:
-        source = RepeatEarlyFrames(source, early_frames, early_repeat)
+        selections.append(
+            ("early", early_frame_indices(source.episodes, early_frames), early_repeat)
+        )
+    if close_frames > 0 and close_repeat > 1:
+        index = close_frame_indices(source.episodes, source.actions(), close_frames)
+        selections.append(("close", index, close_repeat))
+    if selections:
+        source = RepeatFrames(source, selections)
     if len(source) < shard_count:
         raise ValueError(f"{root}: {len(source)} frames cannot be split over {shard_count} shards")
     ds = grain.MapDataset.source(source).shuffle(seed=seed)[shard_index::shard_count]
@@ -380,6 +429,7 @@ def make_loader(
         "num_workers": num_workers,
         "early_frames": early_frames,
         "early_repeat": early_repeat,
+        **({"close_frames": close_frames, "close_repeat": close_repeat} if close_frames else {}),
     }
     return Loader(it, description)
 
@@ -433,7 +483,7 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
     a CLI catches and prints.
 
     Reads ``cfg.data`` (dataset, norm_stats, tokenizer, num_workers, augment, and
-    early_frames / early_repeat where it has them), ``cfg.model``
+    early_frames / early_repeat, close_frames / close_repeat where it has them), ``cfg.model``
     (image_size, pano_size, action_horizon, action_dim, max_token_len) and ``cfg.seed``.
     Empty paths default to ``<dataset>/norm_stats.json`` and ``<dataset>/tokenizer.model``.
     """
@@ -490,6 +540,8 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         privileged=data.privileged_state,
         early_frames=getattr(data, "early_frames", 0),
         early_repeat=getattr(data, "early_repeat", 1),
+        close_frames=getattr(data, "close_frames", 0),
+        close_repeat=getattr(data, "close_repeat", 1),
         pano_target=aux_dim > 0,
         hidden_state=tuple(getattr(data, "hidden_state", ())),
         privileged_scale=getattr(data, "privileged_scale", 1.0),

@@ -120,7 +120,8 @@ def main(argv=None) -> int:
             cfg = cell_config(
                 args.base_config, args.task, encoder, expert, args.data, out, args.overrides
             )
-        except configs.ConfigError as e:
+            cfg.check_sources()
+        except (configs.ConfigError, ValueError) as e:
             print(f"config error: {e}", file=sys.stderr)
             return 2
         print(f"== cell {encoder} / {expert}", flush=True)

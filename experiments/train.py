@@ -52,11 +52,6 @@ def make_data(cfg: TrainConfig, local_batch_size: int):
         raise configs.ConfigError(
             f"data.source must be 'dataset' or 'synthetic', got {cfg.data.source!r}"
         )
-    if cfg.data.early_frames < 0 or cfg.data.early_repeat < 1:
-        raise configs.ConfigError(
-            "data.early_frames must be >= 0 and data.early_repeat >= 1, got "
-            f"{cfg.data.early_frames} and {cfg.data.early_repeat}"
-        )
     from data_pipeline import loader as loader_lib
 
     return loader_lib.loader_for_training(cfg, local_batch_size)
@@ -210,24 +205,11 @@ def main(argv=None) -> int:
     except configs.ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         return 2
-    try:  # no silent random start of a frozen Gemma or panorama encoder
-        cfg.check_frozen_sources()
+    try:  # no silent random start, nor a traceback after the data loads
+        cfg.check_sources()
     except ValueError as e:
         print(f"config error: {e}", file=sys.stderr)
         return 2
-    # Pretrained encoders named but absent: one line now, not a traceback after the data loads.
-    for field, maker in (
-        (
-            "image_encoder",
-            "experiments/keypoint_encoder.sh or experiments.probe_views --save-encoder",
-        ),
-        ("pano_encoder", "experiments.pretrain_pano"),
-    ):
-        path = getattr(cfg, field)
-        if path and not (Path(path) / "encoder.json").is_file():
-            message = f"{field}={path}: no encoder.json there; make one with {maker}"
-            print(f"config error: {message}", file=sys.stderr)
-            return 2
     if args.multihost:
         jax.distributed.initialize()
     try:

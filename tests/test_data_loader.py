@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from data_pipeline import DatasetWriter
-from data_pipeline.loader import FrameSource, RepeatEarlyFrames, make_loader
+from data_pipeline.loader import (
+    FrameSource,
+    RepeatFrames,
+    close_frame_indices,
+    early_frame_indices,
+    make_loader,
+)
 from data_pipeline.manifest import (
     MANIFEST_NAME,
     NORM_STATS_NAME,
@@ -377,8 +383,46 @@ def test_early_frames_repeat_within_each_epoch(dataset):
     # The repeats are shuffled in with the rest, not appended at the epoch's end.
     early = [i for i, (_, f) in enumerate(order) if f < 2]
     assert min(early) < len(order) // 4 and max(early) > 3 * len(order) // 4
-    with pytest.raises(ValueError, match="early frames need"):
-        RepeatEarlyFrames(FrameSource(dataset, 8), frames=2, repeat=1)
+    source = FrameSource(dataset, 8)
+    with pytest.raises(ValueError, match="early frames need .* repeat 1"):
+        RepeatFrames(source, [("early", early_frame_indices(source.episodes, 2), 1)])
+
+
+def test_close_frames_are_the_window_around_each_gripper_closing():
+    # Two episodes of 10 frames. Episode 0: the right gripper closes at frame 4 and opens at 7
+    # (an opening is no close). Episode 1: the left closes at frame 1, the right at frame 9.
+    actions = np.zeros((20, 17), np.float32)
+    right, left = embodiment.ACTION.gripper.start + 1, embodiment.ACTION.gripper.start
+    actions[4:7, right] = 1.0
+    actions[11:, left] = 1.0
+    actions[19, right] = 1.0
+    episodes = [{"start": 0, "length": 10}, {"start": 10, "length": 10}]
+    got = close_frame_indices(episodes, actions, half=2)
+    # Windows are cut at episode ends, and a gripper closed from frame 0 is no close.
+    assert got.tolist() == [2, 3, 4, 5, 6, 10, 11, 12, 13, 17, 18, 19]
+    actions[0:3, right] = 1.0  # closed from the episode's first frame: not a close
+    assert close_frame_indices(episodes, actions, half=0).tolist() == [4, 11, 19]
+
+
+def test_close_frames_repeat_within_each_epoch(dataset):
+    kwargs = dict(COMMON, batch_size=1, seed=3, num_epochs=1, include_ids=True)
+    source = FrameSource(dataset, 8)
+    window = set(close_frame_indices(source.episodes, source.actions(), 1).tolist())
+    assert window  # every synthetic episode closes a gripper once
+    counts = {}
+    loader = make_loader(dataset, close_frames=1, close_repeat=4, **kwargs)
+    for b in loader:
+        i = int(b["ids"]["index"][0])
+        counts[i] = counts.get(i, 0) + 1
+    loader.close()
+    assert sorted(counts) == list(range(len(source)))
+    assert {i for i, c in counts.items() if c == 4} == window
+    assert set(counts.values()) == {1, 4}
+    # Its position is the pipeline's: a state saved without the repeats does not resume it.
+    plain = make_loader(dataset, **kwargs)
+    with pytest.raises(ValueError, match="close_frames"):
+        make_loader(dataset, close_frames=1, close_repeat=4, **kwargs).set_state(plain.get_state())
+    plain.close()
 
 
 def test_the_auxiliary_target_is_each_frames_object_positions_and_its_size_is_checked(

@@ -124,12 +124,24 @@ def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
             "image_encoder=/no/kp: no encoder",
         ),
         (["--config", "debug", "pano_encoder=/no/pano"], "pano_encoder=/no/pano: no encoder.json"),
+        (["--config", "debug", "data.close_frames=-2"], "data.close_frames must be >= 0"),
     ],
 )
 def test_config_errors_are_messages_not_tracebacks(argv, message, capsys):
     assert train.main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+def test_an_ablation_cell_without_its_encoder_is_a_message_before_training(tmp_path, capsys):
+    from experiments import ablate
+
+    argv = ["--task", "move_pen", "--base-config", "debug", "--experts", "tiny_pano"]
+    argv += ["--encoders", "ours", "--out", str(tmp_path), "pano_encoder=/no/pano"]
+    assert ablate.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "pano_encoder=/no/pano: no encoder.json" in err and "Traceback" not in err
+    assert not any(tmp_path.iterdir())  # no cell directory was started
 
 
 def test_overrides_and_json_round_trip():

@@ -10,8 +10,10 @@ import dataclasses
 import json
 import types
 import typing
+from pathlib import Path
 
 from panovla_jax import embodiment
+from panovla_jax.models import encoder_checkpoint
 from panovla_jax.models.panovla import ModelConfig
 from panovla_jax.training.freeze import NAMED_FILTERS
 from panovla_jax.training.optimizer import OptimizerConfig
@@ -50,6 +52,10 @@ class DataConfig:
     # first decision, e.g. Move Pen's turn, is a few frames of each episode; 0 / 1: uniform).
     early_frames: int = 0
     early_repeat: int = 1
+    # The frames within `close_frames` of each gripper close appear `close_repeat` times per
+    # epoch (a policy whose arm lags its close grasps the air; 0 / 1: uniform).
+    close_frames: int = 0
+    close_repeat: int = 1
 
     def __post_init__(self):
         # Checked here, so that a misspelt name is a config error before a run starts.
@@ -60,6 +66,20 @@ class DataConfig:
             unknown = [n for n in getattr(self, field) if n not in names]
             if unknown:
                 raise ValueError(f"{unknown} are not among the names {list(names)}")
+        for frames, repeat in (("early_frames", "early_repeat"), ("close_frames", "close_repeat")):
+            if getattr(self, frames) < 0 or getattr(self, repeat) < 1:
+                raise ValueError(
+                    f"data.{frames} must be >= 0 and data.{repeat} >= 1, got "
+                    f"{getattr(self, frames)} and {getattr(self, repeat)}"
+                )
+
+
+# The commands that write each pretrained-encoder field's directory, for the message when one
+# is missing (they live in the experiments package; this module only names them).
+ENCODER_MAKERS = {
+    "image_encoder": "experiments/keypoint_encoder.sh or experiments.probe_views --save-encoder",
+    "pano_encoder": "experiments.pretrain_pano",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +141,19 @@ class TrainConfig:
                 f"config {self.name!r} freezes {groups} but loads no weights for it: {how}, "
                 "or pass allow_random_frozen=true to train around a random frozen init"
             )
+
+    def check_sources(self) -> None:
+        """Stop (ValueError naming the field) before any data loads when the run could not
+        start from the weights it names: a frozen group left random (`check_frozen_sources`),
+        or an ``image_encoder`` / ``pano_encoder`` directory without its encoder.json."""
+        self.check_frozen_sources()
+        for field, maker in ENCODER_MAKERS.items():
+            path = getattr(self, field)
+            if path and not (Path(path) / encoder_checkpoint.META_FILE).is_file():
+                raise ValueError(
+                    f"{field}={path}: no {encoder_checkpoint.META_FILE} there; make one with "
+                    f"{maker}"
+                )
 
     @property
     def run_dir(self) -> str:
