@@ -45,7 +45,6 @@ import functools
 import math
 import os
 import time
-import typing
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
@@ -542,18 +541,14 @@ def model_config_from_meta(meta: Mapping, *, where: str = "checkpoint") -> Model
         raw = dict(meta["config"]["model"])
     except (KeyError, TypeError):
         raise ValueError(f"{where}: meta has no config.model") from None
-    hints = typing.get_type_hints(ModelConfig)
-    names = {f.name for f in dataclasses.fields(ModelConfig)}
-    unknown = sorted(set(raw) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown model config field(s) {', '.join(unknown)}")
+    from panovla_jax.training.config import ConfigError, from_dict
+
     # Checkpoints from before the field existed were trained without direction channels.
     raw.setdefault("pano_token_directions", False)
-    for key, value in raw.items():
-        if typing.get_origin(hints[key]) is tuple and isinstance(value, list):
-            raw[key] = tuple(value)
     try:
-        return ModelConfig(**raw)
+        return from_dict(ModelConfig, raw)
+    except ConfigError as e:
+        raise ValueError(f"{where}: {e}") from None
     except (TypeError, ValueError) as e:
         raise ValueError(f"{where}: bad model config: {e}") from None
 

@@ -376,6 +376,26 @@ def test_a_run_trained_without_the_state_in_its_prompt_serves_without_it(tokeniz
     assert mask_a.sum() < model.max_token_len
 
 
+@pytest.mark.parametrize("method", ["pi05_pano", "pi05_stacked_pano"])
+def test_a_run_with_its_own_panorama_size_loads_and_acts(tokenizer, tmp_path, method):
+    # run.json and the checkpoint's meta store model.pano_image_size as a JSON list; loaded as
+    # a list the ModelConfig is unhashable and the sampler's jit refused it (found evaluating a
+    # kp_pi05_pano run: every such checkpoint failed to load).
+    rows, cols = support.MODEL.pano_size
+    model = dataclasses.replace(
+        support.MODEL, method=method, siglip_variant="kp6x8d1", pano_image_size=(rows, cols)
+    )
+    base = support.train_config(tokenizer=tokenizer)
+    run = support.write_checkpoint(
+        tmp_path / "run", dataclasses.replace(base, model=model),
+        support.random_params(model), support.norm_stats(), step=1,
+    )  # fmt: skip
+    loaded = policies.load_policy(str(run))
+    assert loaded.model.config.pano_image_size == (rows, cols)
+    actions = loaded.infer(support.raw_observation(0))["actions"]
+    assert actions.shape == (H, embodiment.ACTION_DIM) and np.all(np.isfinite(actions))
+
+
 def test_a_privileged_run_refuses_an_observation_without_its_positions(tokenizer, tmp_path):
     # A privileged-state run fed no positions would see zeros there and act as if blind;
     # a run trained without them never learned those dims, so positions sent to it change

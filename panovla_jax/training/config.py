@@ -169,7 +169,7 @@ class TrainConfig:
         Raises ConfigError naming the section and field that do not fit.
         """
         try:
-            return _from_dict(cls, json.loads(text))
+            return from_dict(cls, json.loads(text))
         except json.JSONDecodeError as e:
             raise ConfigError(f"config file: not JSON ({e})") from None
         except (TypeError, ValueError, AttributeError) as e:
@@ -178,9 +178,13 @@ class TrainConfig:
             raise ConfigError(f"config file: {e}") from None
 
 
-def _from_dict(cls, data: dict):
-    """One dataclass (nested sections recursively) from its `asdict` form; JSON lists become
-    the tuples the fields declare."""
+def from_dict(cls, data: dict):
+    """One config dataclass (nested sections recursively) from its `asdict` form; JSON lists
+    become the tuples the fields declare, optional ones (``tuple[int, int] | None``) included:
+    a list left in a ModelConfig makes it unhashable, and jit takes it as a static argument.
+
+    Raises ConfigError naming an unknown field; a value the dataclass refuses raises its own
+    TypeError or ValueError."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
@@ -192,7 +196,7 @@ def _from_dict(cls, data: dict):
         if typing.get_origin(tp) in (typing.Union, types.UnionType):  # X | None: as X
             tp = next(a for a in typing.get_args(tp) if a is not type(None))
         if dataclasses.is_dataclass(tp) and v is not None:
-            v = _from_dict(tp, v)
+            v = from_dict(tp, v)
         elif typing.get_origin(tp) is tuple and v is not None:
             v = tuple(v)
         kwargs[name] = v
