@@ -10,6 +10,12 @@
 #
 #   bash experiments/keypoint_encoder.sh [OUT_DIR]        (OUT_DIR/encoder: the saved encoder)
 #   EPISODES=12 HELDOUT=4 STEPS=20 bash experiments/keypoint_encoder.sh /tmp/kp   (a smoke run)
+#   PACK=$OUT bash experiments/keypoint_encoder.sh        (also OUT/keypoint_encoder.tar.gz: the
+#                                                         encoder and its probe figures, to bring
+#                                                         back from a machine that keeps no disk)
+# Run it before table1_small.sh, not beside it: on one 16-core host (H200, 2026-12-25) this
+# collection and the policy's, run at once, took 326 s and 208 s, about twice their time alone,
+# and left the training a third of its call.
 set -uo pipefail
 D=${1:-runs/keypoint_encoder}
 EPISODES=${EPISODES:-180}  # pen-shifted episodes collected (the last HELDOUT held out)
@@ -34,3 +40,8 @@ $PY -m experiments.probe_views --data "$D/data" --heldout-episodes "$HELDOUT" \
   >"$D/probe.log" 2>&1 || { tail -5 "$D/probe.log"; exit 1; }
 grep -v -i warn "$D/probe.log" | tail -4
 step "saved $D/encoder"
+if [ -n "${PACK:-}" ]; then
+  mkdir -p "$PACK"
+  tar -czf "$PACK/keypoint_encoder.tar.gz" -C "$D" encoder probe.json \
+    && step "packed $PACK/keypoint_encoder.tar.gz: $(du -h "$PACK/keypoint_encoder.tar.gz" | cut -f1)"
+fi

@@ -34,7 +34,9 @@ TRIALS=${TRIALS:-15}
 NOISE=${NOISE-0.02,0.02,0.1}
 EVAL=${EVAL:-1}
 TRAIN_TIMEOUT=${TRAIN_TIMEOUT:-420}
-SAVE_EVERY=${SAVE_EVERY:-$(( (STEPS + 3) / 4 ))}  # a run cut at TRAIN_TIMEOUT keeps its last save
+# A run cut at TRAIN_TIMEOUT keeps its last save: eight a run, since G9 (RESULTS.md) lost 1,500
+# steps at a quarter's interval.
+SAVE_EVERY=${SAVE_EVERY:-$(( (STEPS + 7) / 8 ))}
 METHODS=${METHODS:-priv pi05 panovla pi05_pano pi05_stacked_pano}
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-1000}
 PY=${PY:-python3}

@@ -352,14 +352,19 @@ def test_a_run_serves_with_its_own_state_inputs(tokenizer, tmp_path):
     assert loaded.metadata["hidden_cameras"] == ["front"]
 
 
-def test_a_run_trained_without_the_state_in_its_prompt_serves_without_it(tokenizer, tmp_path):
-    model = dataclasses.replace(support.MODEL, prompt_state=False, state_token=True)
+def _load_a_run_of(model, tokenizer, tmp_path):
+    """The policy served from a one-step checkpoint of `model` (random weights)."""
     base = support.train_config(tokenizer=tokenizer)
     run = support.write_checkpoint(
         tmp_path / "run", dataclasses.replace(base, model=model),
         support.random_params(model), support.norm_stats(), step=1,
     )  # fmt: skip
-    loaded = policies.load_policy(str(run))
+    return policies.load_policy(str(run))
+
+
+def test_a_run_trained_without_the_state_in_its_prompt_serves_without_it(tokenizer, tmp_path):
+    model = dataclasses.replace(support.MODEL, prompt_state=False, state_token=True)
+    loaded = _load_a_run_of(model, tokenizer, tmp_path)
     prompt = loaded._input_transform.transform.tokenizer
     assert prompt.with_state is False
     ids_a, mask_a = prompt("move the pen", np.full(embodiment.STATE_DIM, -0.5, np.float32))
@@ -385,12 +390,7 @@ def test_a_run_with_its_own_panorama_size_loads_and_acts(tokenizer, tmp_path, me
     model = dataclasses.replace(
         support.MODEL, method=method, siglip_variant="kp6x8d1", pano_image_size=(rows, cols)
     )
-    base = support.train_config(tokenizer=tokenizer)
-    run = support.write_checkpoint(
-        tmp_path / "run", dataclasses.replace(base, model=model),
-        support.random_params(model), support.norm_stats(), step=1,
-    )  # fmt: skip
-    loaded = policies.load_policy(str(run))
+    loaded = _load_a_run_of(model, tokenizer, tmp_path)
     assert loaded.model.config.pano_image_size == (rows, cols)
     actions = loaded.infer(support.raw_observation(0))["actions"]
     assert actions.shape == (H, embodiment.ACTION_DIM) and np.all(np.isfinite(actions))
