@@ -43,8 +43,11 @@ if [ "$PART" != sim ]; then
 fi
 if [ "$PART" != model ]; then
   # Target 4: the simulator at batch 1024 (3 local views at 224², ERP 256×512), the full cast
-  # beside the per-tile culled renderer.
+  # beside the per-tile culled renderer. Round 7's culling lost 3x: some tile always
+  # overflowed K = 8, so every batch fell back to the full cast. Now the overflowing tiles are
+  # cast in full in place (F = 32 or 96 per camera and type) and candidates are picked by rank,
+  # not top_k: prediction, 43 -> about 20 tests a ray at K = 4, so 1.5-2x the full cast.
   echo "### $(date -u +%H:%M:%S) bench_sim"
   timeout "${STEP_TIMEOUT_SIM:-300}" python3 -m experiments.bench_sim --batch 1024 --steps 10 \
-    --tile 8 16 --max-candidates 8 --out "$R/sim.json"
+    --tile 8 --max-candidates 4 --spill-tiles 32 96 --out "$R/sim.json"
 fi

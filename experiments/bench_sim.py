@@ -2,7 +2,7 @@
 
     python -m experiments.bench_sim [--batch 1 4 16 ...] [--steps N] [--out FILE.json]
         [--task move_pen] [--local-size 224] [--pano-height 256] [--fisheye 0]
-        [--compare-mjx-ray] [--tile N ... [--max-candidates K ...]]
+        [--compare-mjx-ray] [--tile N ... [--max-candidates K ...] [--spill-tiles F ...]]
 
 For each batch size n it measures, on the current JAX backend:
 
@@ -15,11 +15,12 @@ For each batch size n it measures, on the current JAX backend:
 - step+render: env steps/s when every step also renders all cameras (the closed-loop figure).
 
 With ``--tile N`` it also times a tile-culled renderer (``Renderer(tile=N,
-max_candidates=K)``, for every N and K given) on the same batched state, beside the full one:
-camera sets/s, rays/s, the speedup, whether its images equal the full render's, whether any
-tile overflowed (then the culled render fell back to the full cast, so its time includes both),
-and the candidates per tile of each geom type (mean and max over tiles, per camera) for
-choosing K.
+max_candidates=K, spill_tiles=F)``, for every N, K and F given) on the same batched state,
+beside the full one: camera sets/s, rays/s, the speedup, whether its images equal the full
+render's, whether more tiles overflowed than F (then the culled render fell back to the full
+cast, so its time includes both), the candidates per tile of each geom type (mean and max over
+tiles, per camera) for choosing K, and the most tiles over K of one camera and type in one env
+for choosing F.
 
 With ``--compare-mjx-ray`` it also times ``vmap(mjx.ray)`` over the ERP's rays of one env
 against this renderer's caster on the same rays. Prints a table and writes JSON with the
@@ -59,6 +60,7 @@ class BenchConfig:
     seed: int  # rng seed of the env resets and random actions
     tiles: tuple[int, ...] = ()  # also time Renderer(tile=N) for each N beside the full render
     max_candidates: tuple[int, ...] = (16,)  # K of the culled renderers, each with each N
+    spill_tiles: tuple[int, ...] = (32,)  # F of the culled renderers, each with each N and K
 
 
 def _parse(argv) -> BenchConfig:
@@ -75,6 +77,13 @@ def _parse(argv) -> BenchConfig:
     p.add_argument(
         "--max-candidates", type=int, nargs="+", default=[16], help="K of the --tile renderers"
     )
+    p.add_argument(
+        "--spill-tiles",
+        type=int,
+        nargs="+",
+        default=[32],
+        help="F of the --tile renderers: overflowing tiles cast in full in place",
+    )
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     if any(b < 1 for b in args.batch) or args.steps < 1:
@@ -83,6 +92,8 @@ def _parse(argv) -> BenchConfig:
         p.error("--local-size and --pano-height must be >= 1, --fisheye >= 0")
     if any(v < 1 for v in args.tile + args.max_candidates):
         p.error("--tile and --max-candidates values must be >= 1")
+    if any(v < 0 for v in args.spill_tiles):
+        p.error("--spill-tiles values must be >= 0")
     cfg = BenchConfig(
         batches=tuple(args.batch),
         steps=args.steps,
@@ -94,6 +105,7 @@ def _parse(argv) -> BenchConfig:
         seed=args.seed,
         tiles=tuple(args.tile),
         max_candidates=tuple(args.max_candidates),
+        spill_tiles=tuple(args.spill_tiles),
     )
     return cfg, args.out
 
@@ -251,9 +263,10 @@ def bench_batch(cfg: BenchConfig, n: int, progress) -> dict:
     row["drawn_geoms"] = renderer.num_geoms
     if cfg.tiles:
         row["culled"] = [
-            bench_culled(cfg, tile, k, env.mj_model, cams, geom_class, render, data)
+            bench_culled(cfg, tile, k, f, env.mj_model, cams, geom_class, render, data)
             for tile in cfg.tiles
             for k in cfg.max_candidates
+            for f in cfg.spill_tiles
         ]
     progress.update(1)
 
@@ -269,11 +282,13 @@ def bench_batch(cfg: BenchConfig, n: int, progress) -> dict:
     return row
 
 
-def bench_culled(cfg: BenchConfig, tile, k, mj_model, cams, geom_class, render_full, data):
-    """Renderer(tile, max_candidates=k) timed on the batched ``data`` beside the full one
-    (``render_full``, jitted), its images compared with the full render's."""
+def bench_culled(cfg: BenchConfig, tile, k, f, mj_model, cams, geom_class, render_full, data):
+    """Renderer(tile, max_candidates=k, spill_tiles=f) timed on the batched ``data`` beside the
+    full one (``render_full``, jitted), its images compared with the full render's."""
     n = jax.tree.leaves(data)[0].shape[0]
-    culled = Renderer(mj_model, cams, geom_class=geom_class, tile=tile, max_candidates=k)
+    culled = Renderer(
+        mj_model, cams, geom_class=geom_class, tile=tile, max_candidates=k, spill_tiles=f
+    )
     render = jax.jit(culled.render_batch_with_stats)
     first, per = _time(render, data, steps=cfg.steps)
     # The full render again, right after: on a shared machine the two times then see the same
@@ -295,6 +310,7 @@ def bench_culled(cfg: BenchConfig, tile, k, mj_model, cams, geom_class, render_f
     return {
         "tile": tile,
         "max_candidates": k,
+        "spill_tiles": f,
         "compile_s": first,
         "sets_per_s": n / per,
         "rays_per_s": n * _rays_per_set(cams) / per,
@@ -308,6 +324,11 @@ def bench_culled(cfg: BenchConfig, tile, k, mj_model, cams, geom_class, render_f
         # {camera: {geom type: [mean, max] candidates per tile over the batch's tiles}}
         "candidates": {
             cam: {t: [float(jnp.mean(c)), int(jnp.max(c))] for t, c in per_type.items()}
+            for cam, per_type in counts.items()
+        },
+        # {camera: {geom type: most tiles over K in one env}}: F must be at least this
+        "tiles_over_k": {
+            cam: {t: int(jnp.max(jnp.sum(c > k, axis=-1))) for t, c in per_type.items()}
             for cam, per_type in counts.items()
         },
     }
@@ -372,7 +393,8 @@ def main(argv=None) -> int:
     for r in rows:
         for c in r.get("culled", []):
             print(
-                f"batch {r['batch']}: tile {c['tile']} K {c['max_candidates']}: "
+                f"batch {r['batch']}: tile {c['tile']} K {c['max_candidates']} "
+                f"F {c['spill_tiles']}: "
                 f"{c['sets_per_s']:.1f} sets/s, {c['rays_per_s'] / 1e6:.2f} Mrays/s "
                 f"(full {c['full_sets_per_s']:.1f} sets/s, {c['full_rays_per_s'] / 1e6:.2f} "
                 f"Mrays/s), speedup {c['speedup']:.2f}x, "
@@ -382,6 +404,9 @@ def main(argv=None) -> int:
             for cam, per_type in c["candidates"].items():
                 text = ", ".join(f"{t} {m:.2f}/{x}" for t, (m, x) in per_type.items())
                 print(f"    candidates per tile (mean/max) {cam}: {text}")
+            for cam, per_type in c["tiles_over_k"].items():
+                text = ", ".join(f"{t} {n}" for t, n in per_type.items())
+                print(f"    most tiles over K in one env {cam}: {text}")
     if comparison:
         print(
             f"ERP {comparison['rays']} rays, {comparison['geoms']} geoms: vmap(mjx.ray) "

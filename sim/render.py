@@ -19,8 +19,11 @@ only they are tested, with the same arithmetic as the full cast, so every (ray, 
 same and ties break the same way: the images equal the full render's. (XLA may still compile
 that arithmetic differently in the two programs: with its default flags they came out bitwise
 equal; at backend optimisation level 0, as the tests run, some depths differed by an ulp or two.)
-A tile with more than K candidates of a type is an overflow; the batched render then falls back
-to the full cast.
+A tile with more than K candidates of a type is an overflow. The first F overflowing tiles of a
+camera and type (``spill_tiles``) are cast against every geom of that type in place, which
+costs F × N² rays; only when more tiles overflow does the batched render fall back to the full
+cast. (At batch 1024 some tile always overflowed at K = 8, so a whole-batch fallback alone
+left culling 3× slower than the full cast on an H200.)
 
 Outputs per camera (pure functions of the data; ``jax.vmap`` over envs, or use
 :meth:`Renderer.render_batch`):
@@ -192,9 +195,12 @@ class Renderer:
       max_candidates: K, the most geoms of one type tested per tile when culling: the culled
         cast's work is [rays, K] per type, so K bounds it. Types with at most K geoms, and
         planes (infinite or room-sized: in nearly every cone), are tested in full. A tile with
-        more than K candidates of a type overflows; :meth:`render_batch` then renders the whole
-        batch with the full cast (exact, at the full cast's cost), and
-        :meth:`render_batch_with_stats` says so. :meth:`candidate_counts` helps choose K.
+        more than K candidates of a type overflows. :meth:`candidate_counts` helps choose K.
+      spill_tiles: F, the overflowing tiles per camera and type that are cast against every
+        geom of the type in place (F × N² × geoms of the type tests, small beside the camera's
+        rays × K). Only when more than F tiles of some camera and type overflow does
+        :meth:`render_batch` render the whole batch with the full cast (exact, at the full
+        cast's cost), and :meth:`render_batch_with_stats` says so. 0: any overflow does.
 
     Geoms that are fully transparent (alpha 0) or in other groups are skipped. Visible geoms of
     unsupported types (mesh, height field, SDF) raise a ValueError naming them.
@@ -211,6 +217,7 @@ class Renderer:
         light_dir: Sequence[float] = DEFAULT_LIGHT_DIR,
         tile: int | None = None,
         max_candidates: int = 16,
+        spill_tiles: int = 32,
     ):
         if not cameras:
             raise ValueError("Renderer needs at least one CameraSpec")
@@ -221,8 +228,11 @@ class Renderer:
             raise ValueError(f"tile must be None or >= 1, got {tile}")
         if max_candidates < 1:
             raise ValueError(f"max_candidates must be >= 1, got {max_candidates}")
+        if spill_tiles < 0:
+            raise ValueError(f"spill_tiles must be >= 0, got {spill_tiles}")
         self.tile = tile
         self.max_candidates = int(max_candidates)
+        self.spill_tiles = int(spill_tiles)
         self.cameras = tuple(cameras)
         self._cams = tuple(self._camera(mj_model, c) for c in cameras)
         if tile is not None:
@@ -339,10 +349,11 @@ class Renderer:
     def render_batch_with_stats(self, data) -> tuple[dict[str, dict[str, jax.Array]], jax.Array]:
         """(:meth:`render_batch`'s images, overflow: bool [] scalar) of batched MJX data.
 
-        With ``tile``, the culled cast renders the batch; if any tile of any camera of any env
-        had more than ``max_candidates`` candidates of a type (``overflow``), the batch is
-        rendered again with the full cast instead. The cond is on one scalar outside the vmap,
-        so only one branch runs. Without ``tile``, overflow is always False.
+        With ``tile``, the culled cast renders the batch; if more than ``spill_tiles`` tiles
+        of one camera and type had more than ``max_candidates`` candidates, in any env
+        (``overflow``), the batch is rendered again with the full cast instead. The cond is on
+        one scalar outside the vmap, so only one branch runs. Without ``tile``, overflow is
+        always False.
         """
         if self.tile is None:
             return jax.vmap(lambda d: self._render(d, cull=False)[0])(data), jnp.bool_(False)
@@ -507,19 +518,22 @@ class Renderer:
 
     def _cast_type_culled(self, gtype, slots, cand, pos, tile_dirs, geom_xpos, geom_xmat):
         """:meth:`_cast_type` of tiled rays tile_dirs [T, P, 3] from pos [3] against each tile's
-        first K = ``max_candidates`` candidates (cand [T, gt] bool): (t [T, P], slot [T, P],
-        overflow bool [], some tile has more than K)."""
+        first K = ``max_candidates`` candidates (cand [T, gt] bool), the first F =
+        ``spill_tiles`` tiles with more than K cast against the whole type instead: (t [T, P],
+        slot [T, P], overflow bool [], more than F tiles had more than K)."""
         slots_j = jnp.asarray(slots, jnp.int32)
         mat = geom_xmat[slots_j]  # [gt, 3, 3]
         centre = jnp.einsum("gji,gj->gi", mat, geom_xpos[slots_j])  # R^T x, [gt, 3]
         o_local = jnp.einsum("gji,j->gi", mat, pos) - centre  # [gt, 3], as _cast_type has it
+        num_tiles, per_tile = tile_dirs.shape[:2]
         num, k_max = len(slots), self.max_candidates
         count = jnp.sum(cand, axis=1, dtype=jnp.int32)  # [T]
-        # Candidates get distinct keys decreasing with position, the rest 0: top_k then lists the
-        # candidates first, in ascending slot order (the order cast's ties follow), whatever its
-        # own tie rule.
-        key = jnp.where(cand, num - jnp.arange(num, dtype=jnp.int32), 0)
-        _, pick = jax.lax.top_k(key, k_max)  # [T, K] positions within this type
+        # The k-th candidate of a tile (ascending slot order, the order cast's ties follow) by
+        # its rank among the tile's candidates: a compare and a sum over [T, K, gt], which a GPU
+        # fuses, where a top_k over 10^7 short rows is a sort.
+        rank = jnp.cumsum(cand, axis=1, dtype=jnp.int32) - 1  # [T, gt]
+        is_kth = cand[:, None, :] & (rank[:, None, :] == jnp.arange(k_max)[None, :, None])
+        pick = jnp.sum(jnp.where(is_kth, jnp.arange(num, dtype=jnp.int32), 0), axis=2)  # [T, K]
         live = jnp.arange(k_max) < count[:, None]  # [T, K]: False for fill entries
         mat_c = mat[pick]  # [T, K, 3, 3]
         o_c, size_c = o_local[pick], self._size[slots_j][pick]  # [T, K, 3]
@@ -529,7 +543,21 @@ class Renderer:
         t = jnp.where(live[:, None, :], t, jnp.inf)  # a fill entry never wins
         t_min, k = _min_and_index(t)  # [T, P]
         slot = jnp.take_along_axis(slots_j[pick], k, axis=1)
-        return t_min, slot, jnp.any(count > k_max)
+        over = count > k_max  # [T]
+        spill = self.spill_tiles
+        if spill == 0:
+            return t_min, slot, jnp.any(over)
+        # The first F overflowing tiles are cast against every geom of the type, exactly as the
+        # full cast does; fill entries point one past the last tile, so their writes drop.
+        (spilled,) = jnp.nonzero(over, size=min(spill, num_tiles), fill_value=num_tiles)
+        rows = jnp.minimum(spilled, num_tiles - 1)
+        s_t, s_slot = self._cast_type(
+            gtype, slots, pos, tile_dirs[rows].reshape(-1, 3), geom_xpos, geom_xmat
+        )
+        s_t, s_slot = s_t.reshape(-1, per_tile), s_slot.reshape(-1, per_tile)
+        t_min = t_min.at[spilled].set(s_t, mode="drop")
+        slot = slot.at[spilled].set(s_slot, mode="drop")
+        return t_min, slot, jnp.sum(over, dtype=jnp.int32) > spill
 
     def _shade(self, origins, dirs, t, slot, geom_xpos, geom_xmat):
         """(rgb [p, 3] uint8, depth [p], seg [p]) of rays [p, 3] whose hits are t, slot [p]."""

@@ -572,12 +572,12 @@ def test_tile_culled_render_equals_the_full_render(pen_states, name):
 
 @pytest.mark.timeout(120)
 def test_tile_overflow_falls_back_to_the_full_cast(pen_states):
-    """max_candidates=1: tiles overflow, it is reported, and the images are still exact (for
-    the batch, and for one state through render's own cond)."""
+    """max_candidates=1 and no spill tiles: tiles overflow, it is reported, and the images are
+    still exact (for the batch, and for one state through render's own cond)."""
     model, geom_class, batch = pen_states
     cams = [CameraSpec("front", "pinhole", 12, 16)]
     full = Renderer(model, cams, geom_class=geom_class)
-    culled = Renderer(model, cams, geom_class=geom_class, tile=4, max_candidates=1)
+    culled = Renderer(model, cams, geom_class=geom_class, tile=4, max_candidates=1, spill_tiles=0)
     expected = jax.tree.map(np.asarray, jax.jit(full.render_batch)(batch))
     counts = jax.jit(jax.vmap(culled.candidate_counts))(batch)
     assert int(counts["front"]["box"].max()) > 1  # a real overflow
@@ -590,3 +590,28 @@ def test_tile_overflow_falls_back_to_the_full_cast(pen_states):
         full.candidate_counts(jax.tree.map(lambda x: x[0], batch))
     with pytest.raises(ValueError, match="max_candidates"):
         Renderer(model, cams, tile=4, max_candidates=0)
+    with pytest.raises(ValueError, match="spill_tiles"):
+        Renderer(model, cams, tile=4, spill_tiles=-1)
+
+
+@pytest.mark.timeout(120)
+def test_overflowing_tiles_are_cast_in_full_in_place(pen_states):
+    """K = 2 leaves many tiles with more candidates. With enough spill tiles they are cast
+    against every geom of their type in place: no whole-batch fallback, the same images. With
+    fewer spill tiles than overflowing tiles the batch falls back, and is still exact."""
+    model, geom_class, batch = pen_states
+    cams = [CameraSpec("front", "pinhole", 24, 32), CameraSpec(E.PANO_CAMERA, "erp", 16, 32)]
+    full = Renderer(model, cams, geom_class=geom_class)
+    expected = jax.tree.map(np.asarray, jax.jit(full.render_batch)(batch))
+    roomy = Renderer(model, cams, geom_class=geom_class, tile=4, max_candidates=2, spill_tiles=32)
+    counts = jax.tree.map(np.asarray, jax.jit(jax.vmap(roomy.candidate_counts))(batch))
+    over = {c.name: (counts[c.name]["box"] > 2).sum(axis=1) for c in cams}  # [envs] per camera
+    assert all(o.max() > 1 for o in over.values()), over  # several tiles overflow per camera
+    assert all(o.max() <= 32 for o in over.values()), over
+    images, overflow = jax.jit(roomy.render_batch_with_stats)(batch)
+    assert not bool(overflow)
+    _same_images(jax.tree.map(np.asarray, images), expected)
+    tight = Renderer(model, cams, geom_class=geom_class, tile=4, max_candidates=2, spill_tiles=1)
+    images, overflow = jax.jit(tight.render_batch_with_stats)(batch)
+    assert bool(overflow)
+    _same_images(jax.tree.map(np.asarray, images), expected)
