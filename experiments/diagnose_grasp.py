@@ -5,8 +5,10 @@ recorded layouts, one gripper's approach to one body measured step by step (`sim
       --task move_pen --per-setting 5 --out runs/diag_P1
 
 Writes diagnose.json (per trial: stages; closest approach; where the body lay in the base frame
-when the gripper first closed, for the policy and for the expert) and grasp_probe.png, and
-prints the table. Plain-MuJoCo twin, as `experiments.evaluate --backend twin`.
+when the gripper first closed, for the policy and for the expert; and a summary: how far the
+policy's close was from the expert's, for the grasped and the missed trials) and
+grasp_probe.png, and prints the table and the summary. Plain-MuJoCo twin, as
+`experiments.evaluate --backend twin`.
 """
 
 from __future__ import annotations
@@ -109,6 +111,54 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def offset_summary(result: dict) -> dict:
+    """How far the policy's first close was from the expert's, for grasped and missed trials.
+
+    The offset is the distance (cm) between where the body lay in the base frame at the
+    policy's first close and where it lay at the expert replay's, per trial where both closed.
+    Returns {"grasped" | "missed": {"trials": n, "closed": n with both closes,
+    "offset_cm_median", "offset_cm_p90", "offset_x_cm_median" (policy − expert, forward):
+    float | None}}.
+    """
+    k = get_task(result["task"]).stages.index(result["grasp_stage"])
+    groups = {"grasped": [], "missed": []}
+    counts = {"grasped": 0, "missed": 0}
+    for t in result["trials"]:
+        p, e = t["policy"], t["expert"]
+        group = "grasped" if p["stages"][k] else "missed"
+        counts[group] += 1
+        if p["close_step"] >= 0 and e["close_step"] >= 0:
+            d = 100 * (np.asarray(p["close_body_in_base"]) - np.asarray(e["close_body_in_base"]))
+            groups[group].append(d)
+    out = {}
+    for group, ds in groups.items():
+        d = np.asarray(ds).reshape(-1, 2)
+        dist = np.linalg.norm(d, axis=1)
+        out[group] = {
+            "trials": counts[group],
+            "closed": len(ds),
+            "offset_cm_median": float(np.median(dist)) if len(ds) else None,
+            "offset_cm_p90": float(np.quantile(dist, 0.9)) if len(ds) else None,
+            "offset_x_cm_median": float(np.median(d[:, 0])) if len(ds) else None,
+        }
+    return out
+
+
+def summary_lines(summary: dict) -> str:
+    """One line per group of :func:`offset_summary`."""
+    lines = []
+    for group, g in summary.items():
+        text = f"{group}: {g['trials']} trials, {g['closed']} with both closes"
+        if g["closed"]:
+            text += (
+                f"; body offset from the expert's at the close: median "
+                f"{g['offset_cm_median']:.1f} cm, p90 {g['offset_cm_p90']:.1f} cm, "
+                f"forward {g['offset_x_cm_median']:+.1f} cm (median)"
+            )
+        lines.append(text)
+    return "\n".join(lines)
+
+
 def plot(result: dict, path: Path) -> None:
     import matplotlib
 
@@ -184,11 +234,13 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, KeyError, policies.PolicyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    result["summary"] = offset_summary(result)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "diagnose.json").write_text(json.dumps(result, indent=2))
     plot(result, out / "grasp_probe.png")
     print(table(result))
+    print(summary_lines(result["summary"]))
     print(f"wrote {out / 'diagnose.json'} and {out / 'grasp_probe.png'}")
     return 0
 

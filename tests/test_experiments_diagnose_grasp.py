@@ -51,6 +51,45 @@ def test_the_expert_replay_grasps_where_it_was_recorded(setup, tmp_path, capsys)
         assert set(t["policy"]) >= {"stages", "min_dist", "close_step", "close_body_in_base"}
     assert (out / "grasp_probe.png").stat().st_size > 0
     assert "| grasp_pen |" in capsys.readouterr().out
+    summary = result["summary"]
+    assert summary["grasped"]["trials"] + summary["missed"]["trials"] == 3
+
+
+def _trial(grasped: bool, policy_at_close, expert_at_close=(0.52, -0.15)):
+    def side(stages, at):
+        return {"stages": stages, "close_step": -1 if at is None else 10,
+                "close_body_in_base": [0.0, 0.0] if at is None else list(at)}  # fmt: skip
+
+    return {
+        "setting": "front",
+        "policy": side([1, int(grasped), 0], policy_at_close),
+        "expert": side([1, 1, 1], expert_at_close),
+    }
+
+
+def test_the_summary_separates_the_grasped_from_the_missed_closes():
+    """Offsets in cm from the expert's close, per group; a trial whose policy never closed
+    counts in its group but has no offset."""
+    result = {
+        "task": "move_pen",
+        "grasp_stage": "grasp_pen",
+        "trials": [
+            _trial(True, (0.52, -0.14)),  # 1 cm aside
+            _trial(True, (0.54, -0.15)),  # 2 cm ahead
+            _trial(False, (0.46, -0.15)),  # 6 cm short
+            _trial(False, None),  # never closed
+        ],
+    }
+    s = diagnose_grasp.offset_summary(result)
+    assert s["grasped"]["trials"] == 2 and s["grasped"]["closed"] == 2
+    assert s["grasped"]["offset_cm_median"] == pytest.approx(1.5)
+    assert s["missed"]["trials"] == 2 and s["missed"]["closed"] == 1
+    assert s["missed"]["offset_cm_median"] == pytest.approx(6.0)
+    assert s["missed"]["offset_x_cm_median"] == pytest.approx(-6.0)
+    none = diagnose_grasp.offset_summary({**result, "trials": result["trials"][:2]})
+    assert none["missed"] == {"trials": 0, "closed": 0, "offset_cm_median": None,
+                              "offset_cm_p90": None, "offset_x_cm_median": None}  # fmt: skip
+    assert "missed: 0 trials" in diagnose_grasp.summary_lines(none)
 
 
 def test_bad_input_is_one_line(setup, tmp_path, capsys):
