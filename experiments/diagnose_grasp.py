@@ -132,15 +132,15 @@ def offset_summary(result: dict) -> dict:
             groups[group].append(d)
     out = {}
     for group, ds in groups.items():
-        d = np.asarray(ds).reshape(-1, 2)
-        dist = np.linalg.norm(d, axis=1)
-        out[group] = {
-            "trials": counts[group],
-            "closed": len(ds),
-            "offset_cm_median": float(np.median(dist)) if len(ds) else None,
-            "offset_cm_p90": float(np.quantile(dist, 0.9)) if len(ds) else None,
-            "offset_x_cm_median": float(np.median(d[:, 0])) if len(ds) else None,
-        }
+        g = {"trials": counts[group], "closed": len(ds), "offset_cm_median": None,
+             "offset_cm_p90": None, "offset_x_cm_median": None}  # fmt: skip
+        if ds:
+            d = np.asarray(ds)  # [closed, 2] cm
+            dist = np.linalg.norm(d, axis=1)
+            g["offset_cm_median"] = float(np.median(dist))
+            g["offset_cm_p90"] = float(np.quantile(dist, 0.9))
+            g["offset_x_cm_median"] = float(np.median(d[:, 0]))
+        out[group] = g
     return out
 
 

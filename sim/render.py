@@ -197,10 +197,11 @@ class Renderer:
         planes (infinite or room-sized: in nearly every cone), are tested in full. A tile with
         more than K candidates of a type overflows. :meth:`candidate_counts` helps choose K.
       spill_tiles: F, the overflowing tiles per camera and type that are cast against every
-        geom of the type in place (F × N² × geoms of the type tests, small beside the camera's
-        rays × K). Only when more than F tiles of some camera and type overflow does
-        :meth:`render_batch` render the whole batch with the full cast (exact, at the full
-        cast's cost), and :meth:`render_batch_with_stats` says so. 0: any overflow does.
+        geom of the type in place: F × N² × geoms of the type tests, paid whether or not F
+        tiles overflow, so keep F a few percent of a camera's tiles. Only when more than F
+        tiles of some camera and type overflow does :meth:`render_batch` render the whole
+        batch with the full cast (exact, at the full cast's cost), and
+        :meth:`render_batch_with_stats` says so. 0: any overflow does.
 
     Geoms that are fully transparent (alpha 0) or in other groups are skipped. Visible geoms of
     unsupported types (mesh, height field, SDF) raise a ValueError naming them.
