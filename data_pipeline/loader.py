@@ -38,8 +38,11 @@ from pathlib import Path
 import grain
 import numpy as np
 
+from data_pipeline import feature_cache
+from data_pipeline.feature_cache import FeatureCache
 from data_pipeline.manifest import MANIFEST_NAME, NORM_STATS_NAME, DatasetError
 from data_pipeline.reader import Dataset
+from data_pipeline.records import decode_image
 from data_pipeline.transforms import (
     PRIVILEGED_EXTRA,
     AugmentConfig,
@@ -73,8 +76,15 @@ class FrameSource:
         pano_size: tuple[int, int] | None = None,  # than needed (None: full size)
         privileged: bool = False,  # add "privileged" from the PRIVILEGED_EXTRA extra
         pano_target: bool = False,  # add "pano_target" from the same extra
+        features: FeatureCache | None = None,  # cached fields in place of the pixels they encode
     ):
         self._dataset = Dataset(root)
+        self._features = features
+        if features is not None and features.num_frames != self._dataset.num_frames:
+            raise DatasetError(
+                f"{features.directory}: a feature cache of {features.num_frames} frames, "
+                f"{root} has {self._dataset.num_frames}"
+            )
         self._privileged = privileged
         self._pano_target = pano_target
         wanted = [n for n, on in [("data.privileged_state", privileged),
@@ -102,7 +112,17 @@ class FrameSource:
 
     def __getitem__(self, index: int) -> dict:
         index = int(index)
-        fr = self._dataset.frame(index, reduce=self._reduce)
+        cached = {} if self._features is None else self._features.frame(index)
+        if cached:
+            # The cache stands in for the local views; the panorama is decoded only if needed.
+            fr = self._dataset.frame(index, decode_images=False)
+            fr["images"] = {}
+            if "pano_cells" in cached:
+                fr["pano"] = None
+            else:
+                fr["pano"] = decode_image(fr["pano"], self._reduce.get("pano", 1))
+        else:
+            fr = self._dataset.frame(index, reduce=self._reduce)
         ep = self._episodes[fr["episode_index"]]
         low = self._dataset.lowdim()
         episode_actions = low["action"][ep["start"] : ep["start"] + ep["length"]]
@@ -119,6 +139,7 @@ class FrameSource:
             "episode_index": fr["episode_index"],
             "frame_index": fr["frame_index"],
         }
+        out.update(cached)
         if self._privileged:
             out["privileged"] = fr["extras"][PRIVILEGED_EXTRA]
         if self._pano_target:
@@ -337,6 +358,7 @@ def make_loader(
     hidden_state: tuple[str, ...] = (),
     privileged_scale: float = 1.0,
     hidden_cameras: tuple[str, ...] = (),
+    features: FeatureCache | None = None,
 ) -> Loader:
     """Batches of one JAX process's shard of a dataset (see the module docstring).
 
@@ -355,8 +377,14 @@ def make_loader(
     hidden_state: state dim names the model never sees (InputTransform.hidden_state).
     privileged_scale: metres per input unit of the privileged positions.
     hidden_cameras: local camera names the model never sees (InputTransform.hidden_cameras).
+    features: a feature cache of this dataset (data_pipeline.feature_cache): the observations
+    carry its fields ("view_detections", "pano_cells") instead of the images (the pano) they
+    were computed from, whose masks the cache keeps. Not with augment (an augmented image is
+    not the one cached).
     """
     root = Path(dataset_root)
+    if features is not None and augment:
+        raise ValueError("a feature cache holds unaugmented frames; it cannot serve augment=True")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if not 0 <= seed < 2**32:
@@ -391,6 +419,7 @@ def make_loader(
         transform.pano_size,
         privileged=privileged,
         pano_target=pano_target,
+        features=features,
     )
     selections = []
     if early_frames > 0 and early_repeat > 1:
@@ -475,7 +504,33 @@ def check_dataset_root(path: str | os.PathLike) -> Path:
     return root
 
 
-def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, NormStats]]:
+def feature_cache_for_training(cfg, spec: dict, encode, *, progress: bool = True) -> FeatureCache:
+    """The feature cache of a training config (``cfg.data.feature_cache``; the trainer's
+    ``feature_plan()`` gives spec and encode), built first from the dataset's frames as the
+    loader transforms them (no augmentation) if this spec has none yet."""
+    data, model = cfg.data, cfg.model
+    root = check_dataset_root(data.dataset)
+    stats_path = Path(data.norm_stats) if data.norm_stats else root / NORM_STATS_NAME
+    transform = InputTransform(
+        norm_stats=load_norm_stats(stats_path),
+        image_size=tuple(model.image_size),
+        pano_size=tuple(model.pano_size),
+        model_action_dim=model.action_dim,
+        hidden_cameras=tuple(getattr(data, "hidden_cameras", ())),
+    )
+
+    def frames():
+        source = FrameSource(root, model.action_horizon, transform.image_size, transform.pano_size)
+        return len(source), (transform(source[i]) for i in range(len(source)))
+
+    return feature_cache.open_or_build(
+        data.feature_cache, root, spec, frames, encode, progress=progress
+    )
+
+
+def loader_for_training(
+    cfg, local_batch_size: int, features: FeatureCache | None = None
+) -> tuple[Loader, dict[str, NormStats]]:
     """The loader of a training config for this JAX process, and the norm stats it uses.
 
     Every problem with the data (dataset, norm stats, tokenizer, a corrupt file) is a
@@ -486,6 +541,7 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
     early_frames / early_repeat, close_frames / close_repeat where it has them), ``cfg.model``
     (image_size, pano_size, action_horizon, action_dim, max_token_len) and ``cfg.seed``.
     Empty paths default to ``<dataset>/norm_stats.json`` and ``<dataset>/tokenizer.model``.
+    ``features``: the run's feature cache (:func:`feature_cache_for_training`).
     """
     data, model = cfg.data, cfg.model
     root = check_dataset_root(data.dataset)
@@ -546,5 +602,6 @@ def loader_for_training(cfg, local_batch_size: int) -> tuple[Loader, dict[str, N
         hidden_state=tuple(getattr(data, "hidden_state", ())),
         privileged_scale=getattr(data, "privileged_scale", 1.0),
         hidden_cameras=tuple(getattr(data, "hidden_cameras", ())),
+        features=features,
     )
     return loader, norm_stats

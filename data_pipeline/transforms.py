@@ -311,7 +311,10 @@ class InputTransform:
     [p] float32 (metres, sim only) fills the state's padding dims d .. d+p-1, divided by
     ``privileged_scale``: only a model with ``state_token`` reads them (the prompt carries the
     d real dims). An optional
-    "pano_target" [p] float32 passes through as the sample's "pano_target".
+    "pano_target" [p] float32 passes through as the sample's "pano_target". A feature cache's
+    "view_detections" [n_cam, K, 3] (with "view_masks" {camera: bool}) and "pano_cells"
+    [gh, gw, c] (data_pipeline.feature_cache) leave in the observation in place of "images"
+    and "pano".
     """
 
     norm_stats: dict[str, NormStats]  # "state" and "actions" (actions: of the relative form)
@@ -369,7 +372,11 @@ class InputTransform:
             state_norm[[embodiment.STATE.names.index(n) for n in self.hidden_state]] = 0.0
 
         images, masks = {}, {}
+        detections = raw.get("view_detections")  # a feature cache's, in place of the views
         for cam in embodiment.LOCAL_CAMERAS:
+            if detections is not None:
+                masks[cam] = np.bool_(raw["view_masks"][cam])
+                continue
             img = None if cam in self.hidden_cameras else raw["images"].get(cam)
             if img is None:
                 images[cam] = self._blank(self.image_size)
@@ -383,7 +390,9 @@ class InputTransform:
             images[cam] = self._pixels(img)
             masks[cam] = np.bool_(True)
         pano_mask = bool(raw.get("pano_mask", True))
-        if pano_mask:
+        if raw.get("pano_cells") is not None:
+            pano = None  # a feature cache's cells stand in for it
+        elif pano_mask:
             pano = resize(raw["pano"], *self.pano_size)
             if self.augment is not None:
                 # The ERP's columns are directions in the robot frame: no crop, rotation or roll.
@@ -408,6 +417,12 @@ class InputTransform:
             "pano_mask": np.bool_(pano_mask),
             "state": pad_last(state_in, self.model_action_dim),
         }
+        if detections is not None:
+            del obs["images"]
+            obs["view_detections"] = np.asarray(detections, np.float32)
+        if pano is None:
+            del obs["pano"]
+            obs["pano_cells"] = np.asarray(raw["pano_cells"], np.float32)
         if self.tokenizer is not None:
             ids, mask = self.tokenizer(raw["instruction"], state_norm)
             obs["tokenized_prompt"] = np.asarray(ids, np.int32)

@@ -44,8 +44,9 @@ class NonFiniteLossError(RuntimeError):
     """Training produced NaN/Inf; the message names the step and the last good checkpoint."""
 
 
-def make_data(cfg: TrainConfig, local_batch_size: int):
-    """The batch iterator for this host, with get_state/set_state; and the norm stats."""
+def make_data(cfg: TrainConfig, local_batch_size: int, trainer=None, progress: bool = True):
+    """The batch iterator for this host, with get_state/set_state; and the norm stats. With
+    data.feature_cache the trainer's frozen encoders fill the cache first if it lacks them."""
     if cfg.data.source == "synthetic":
         return SyntheticSource(cfg.model, local_batch_size, cfg.data.synthetic_size, cfg.seed), None
     if cfg.data.source != "dataset":
@@ -54,7 +55,17 @@ def make_data(cfg: TrainConfig, local_batch_size: int):
         )
     from data_pipeline import loader as loader_lib
 
-    return loader_lib.loader_for_training(cfg, local_batch_size)
+    features = None
+    if cfg.data.feature_cache:
+        if trainer is None:
+            raise configs.ConfigError("data.feature_cache needs the run's trainer (its encoders)")
+        try:
+            spec, encode = trainer.feature_plan()
+        except ValueError as e:
+            raise configs.ConfigError(str(e)) from None
+        features = loader_lib.feature_cache_for_training(cfg, spec, encode, progress=progress)
+        print(f"feature cache {features.directory}: {', '.join(features.fields)}", flush=True)
+    return loader_lib.loader_for_training(cfg, local_batch_size, features=features)
 
 
 def run(
@@ -71,7 +82,7 @@ def run(
     if data is None:
         # The data opens before the run directory is claimed: a run refused for its data leaves
         # nothing behind, so rerunning with the corrected data.dataset= is still this run.
-        data, stats = make_data(cfg, trainer.local_batch_size)
+        data, stats = make_data(cfg, trainer.local_batch_size, trainer, progress)
     resuming = checkpoint.claim_run_dir(run_dir, config_json, overwrite=cfg.overwrite)
     norm_stats = None  # JSON form, for the checkpoint meta; None for synthetic data
     if stats is not None:

@@ -37,6 +37,8 @@ Array = jax.Array
 # A variant is "kp<K>x<C>d<D>[-relu]": K keypoints, C channels in each of D convolution layers;
 # each map read by the spatial soft-argmax, or with "-relu" by the centroid of its positive part.
 _VARIANT = re.compile(r"kp(\d+)x(\d+)d(\d+)(-relu)?")
+# What a keypoint map answers: its expected (x, y) in [-1, 1] and how strongly it fired.
+DETECTION_DIM = 3
 
 
 def decode_variant(variant: str) -> tuple[int, int, int, str]:
@@ -104,14 +106,42 @@ class Module(nn.Module):
     log_temperature_init: float = -2.0
 
     @nn.compact
-    def __call__(self, image: Array, train: bool = False) -> tuple[Array, dict[str, Array]]:
+    def __call__(
+        self, image: Array | None, train: bool = False, detections: Array | None = None
+    ) -> tuple[Array, dict[str, Array]]:
         """image [b, h, w, 3] → (tokens [b, K, width], {"coords" [b, K, 2] in [-1, 1],
         "presence" [b, K] how strongly each map fired: the second output of
-        spatial_soft_argmax or relu_centroid})."""
+        spatial_soft_argmax or relu_centroid; "detections" [b, K, DETECTION_DIM] both
+        together}).
+
+        ``detections`` [b, K, DETECTION_DIM] (an earlier call's, e.g. a feature cache's) replaces
+        the image: the convolutions, the part a frozen encoder spends its time in, are skipped
+        and the same tokens come out."""
         del train  # no dropout or batch statistics: the encoder is the same in both modes
         keypoints, channels, depth, weighting = decode_variant(self.variant)
-        if image.ndim != 4 or image.shape[-1] != 3:
-            raise ValueError(f"keypoint encoder expects images [b, h, w, 3], got {image.shape}")
+        if detections is None:
+            feats = self._detect(image, keypoints, channels, depth, weighting)
+        else:
+            if detections.ndim != 3 or detections.shape[1:] != (keypoints, DETECTION_DIM):
+                raise ValueError(
+                    f"keypoint encoder {self.variant}: detections must be "
+                    f"[b, {keypoints}, {DETECTION_DIM}], got {detections.shape}"
+                )
+            feats = jnp.asarray(detections, jnp.float32)
+        coords, presence = feats[..., :2], feats[..., 2]
+        # The MLP is shared by the keypoints; attention downstream needs to know which is which.
+        identity = self.param(
+            "keypoint_embedding", nn.initializers.normal(0.02), (keypoints, self.hidden)
+        )
+        hidden = nn.gelu(nn.Dense(self.hidden, name="token_in")(feats) + identity)
+        tokens = nn.Dense(self.width, name="head")(hidden)
+        return tokens, {"coords": coords, "presence": presence, "detections": feats}
+
+    def _detect(self, image: Array, keypoints: int, channels: int, depth: int, weighting: str):
+        """image [b, h, w, 3] → detections [b, K, DETECTION_DIM]: (x, y, presence) per map."""
+        if image is None or image.ndim != 4 or image.shape[-1] != 3:
+            got = None if image is None else image.shape
+            raise ValueError(f"keypoint encoder expects images [b, h, w, 3], got {got}")
         b, h, w, _ = image.shape
         grid = jnp.broadcast_to(pixel_grid(h, w), (b, h, w, 2))
         x = jnp.concatenate([jnp.asarray(image, jnp.float32), grid], axis=-1)
@@ -125,11 +155,4 @@ class Module(nn.Module):
             coords, presence = spatial_soft_argmax(maps, jnp.exp(log_t))
         else:  # "relu": a thresholded detector's centroid
             coords, presence = relu_centroid(maps)
-        feats = jnp.concatenate([coords, presence[..., None]], axis=-1)  # [b, K, 3]
-        # The MLP is shared by the keypoints; attention downstream needs to know which is which.
-        identity = self.param(
-            "keypoint_embedding", nn.initializers.normal(0.02), (keypoints, self.hidden)
-        )
-        hidden = nn.gelu(nn.Dense(self.hidden, name="token_in")(feats) + identity)
-        tokens = nn.Dense(self.width, name="head")(hidden)
-        return tokens, {"coords": coords, "presence": presence}
+        return jnp.concatenate([coords, presence[..., None]], axis=-1)

@@ -41,6 +41,11 @@ class Observation:
     state: jax.Array  # [b, A]
     tokenized_prompt: jax.Array  # [b, L]
     tokenized_prompt_mask: jax.Array  # [b, L]
+    # A frozen encoder's outputs computed once per frame (data_pipeline.feature_cache), standing
+    # in for the pixels they came from: None where the model reads the pixels. With them the
+    # images (or the pano) may be absent: images {} and pano None.
+    view_detections: jax.Array | None = None  # [b, n_cam, K, 3] keypoint detections per view
+    pano_cells: jax.Array | None = None  # [b, gh, gw, c] the adapter's pooled panorama cells
 
     @property
     def batch_size(self) -> int:
@@ -52,7 +57,7 @@ class Observation:
         are. Call it inside the jitted function, where the map fuses into the first read."""
 
         def to_range(x):
-            if x.dtype != jnp.uint8:
+            if x is None or x.dtype != jnp.uint8:
                 return x
             return x.astype(jnp.float32) / 127.5 - 1.0
 
@@ -63,10 +68,11 @@ class Observation:
     @classmethod
     def from_dict(cls, data: Mapping) -> Observation:
         """Builds an observation from the loader's nested dict, naming any missing key."""
+        detections, cells = data.get("view_detections"), data.get("pano_cells")
         required = (
-            "images",
+            *(("images",) if detections is None else ()),
             "image_masks",
-            "pano",
+            *(("pano",) if cells is None else ()),
             "pano_mask",
             "state",
             "tokenized_prompt",
@@ -75,17 +81,21 @@ class Observation:
         missing = [k for k in required if k not in data]
         if missing:
             raise KeyError(f"observation is missing {', '.join(missing)}")
-        cams = [c for c in embodiment.LOCAL_CAMERAS if c not in data["images"]]
-        if cams:
-            raise KeyError(f"observation.images is missing camera(s) {', '.join(cams)}")
+        images = data.get("images") or {}
+        if detections is None:
+            cams = [c for c in embodiment.LOCAL_CAMERAS if c not in images]
+            if cams:
+                raise KeyError(f"observation.images is missing camera(s) {', '.join(cams)}")
         return cls(
-            images={c: data["images"][c] for c in embodiment.LOCAL_CAMERAS},
+            images={c: images[c] for c in embodiment.LOCAL_CAMERAS if c in images},
             image_masks={c: data["image_masks"][c] for c in embodiment.LOCAL_CAMERAS},
-            pano=data["pano"],
+            pano=data.get("pano"),
             pano_mask=data["pano_mask"],
             state=data["state"],
             tokenized_prompt=data["tokenized_prompt"],
             tokenized_prompt_mask=data["tokenized_prompt_mask"],
+            view_detections=detections,
+            pano_cells=cells,
         )
 
 

@@ -361,13 +361,14 @@ class PanoTokenAdapter(nn.Module):
     # feature beside its mean, so that a target a few feature pixels wide is not averaged away
     pooling: str = "mean"
 
-    @nn.compact
-    def __call__(self, features):
+    def pool(self, features):
+        """Dense features [b, h, w, c] → the pooled cells [b, gh, gw, c'] the MLP reads (c' = c,
+        + 3 with ``directions``, doubled by "mean_max"). No parameters: for a frozen encoder it
+        is a function of the frame alone, which a feature cache may store."""
         if features.ndim != 4:
             raise ValueError(
                 f"PanoTokenAdapter: expected features [b, h, w, c]; got {features.shape}"
             )
-        dtype = _DTYPES[self.dtype]
         if self.directions:
             b, h, w, _ = features.shape
             rays = spherical.erp_rays(h, w, xp=jnp).astype(features.dtype)  # [h, w, 3]
@@ -378,6 +379,20 @@ class PanoTokenAdapter(nn.Module):
             raise ValueError(f"pooling must be 'mean' or 'mean_max', got {self.pooling!r}")
         if self.pooling == "mean_max":
             pooled = jnp.concatenate([pooled, adaptive_max_pool(features, self.grid)], axis=-1)
+        return pooled
+
+    @nn.compact
+    def __call__(self, features, pooled=None):
+        """features [b, h, w, c], or ``pooled`` [b, gh, gw, c'] (:meth:`pool`'s, e.g. cached)
+        in their place → tokens [b, gh·gw, width]."""
+        dtype = _DTYPES[self.dtype]
+        if pooled is None:
+            pooled = self.pool(features)
+        elif pooled.ndim != 4 or tuple(pooled.shape[1:3]) != tuple(self.grid):
+            raise ValueError(
+                f"PanoTokenAdapter: pooled cells must be [b, {self.grid[0]}, {self.grid[1]}, c]; "
+                f"got {pooled.shape}"
+            )
         tokens = pooled.reshape(pooled.shape[0], -1, pooled.shape[-1]).astype(dtype)
         tokens = nn.Dense(self.hidden or self.width, dtype=dtype, name="mlp_in")(tokens)
         tokens = nn.gelu(tokens)

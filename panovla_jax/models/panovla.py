@@ -380,13 +380,22 @@ class PanoVLA(nn.Module):
         tokens, _ = self.PaliGemma.img(images.reshape(b * n, *images.shape[2:]))
         return tokens.reshape(b, n, *tokens.shape[1:])
 
+    def _view_detection_tokens(self, detections: jax.Array) -> jax.Array:
+        """[b, n, K, 3] cached keypoint detections → [b, n, K, d]: the tokens ``_siglip`` makes
+        of the images they were detected in."""
+        b, n = detections.shape[:2]
+        tokens, _ = self.PaliGemma.img(None, detections=detections.reshape(b * n, -1, 3))
+        return tokens.reshape(b, n, *tokens.shape[1:])
+
     def _prefix_images(self, obs: Observation) -> list[tuple[jax.Array, jax.Array]]:
         """Images the VLM sees and their masks, in groups of one size: [([b, n, v, w, 3],
         [b, n]), ...]; the local views, and the panorama image (with them where it has their
-        size, else in a group of its own at pano_image_size)."""
+        size, else in a group of its own at pano_image_size). With ``view_detections`` the
+        local views are not among them (embed_views reads the detections)."""
         cfg = self.config
-        images = [obs.images[c] for c in embodiment.LOCAL_CAMERAS]
-        masks = [obs.image_masks[c] for c in embodiment.LOCAL_CAMERAS]
+        cached = obs.view_detections is not None
+        images = [] if cached else [obs.images[c] for c in embodiment.LOCAL_CAMERAS]
+        masks = [] if cached else [obs.image_masks[c] for c in embodiment.LOCAL_CAMERAS]
         groups = []
         if cfg.pano_route in IMAGE_ROUTES:
             out_h, out_w = cfg.pano_image_size or cfg.image_size
@@ -400,16 +409,24 @@ class PanoVLA(nn.Module):
                     obs.pano
                 )
                 pano = resize_with_pad(stacked, out_h, out_w)
-            if (out_h, out_w) == tuple(cfg.image_size):
+            if (out_h, out_w) == tuple(cfg.image_size) and images:
                 images.append(pano)
                 masks.append(obs.pano_mask)
             else:
                 groups.append((pano[:, None], obs.pano_mask[:, None]))
+        if not images:
+            return groups
         return [(jnp.stack(images, axis=1), jnp.stack(masks, axis=1)), *groups]
 
     def embed_views(self, obs: Observation):
         """→ the VLM's image tokens [b, n·t_img, d_vlm] and their mask [b, n·t_img]."""
         tokens, masks = [], []
+        if obs.view_detections is not None:  # the local views, in LOCAL_CAMERAS order
+            img_tokens = self._view_detection_tokens(obs.view_detections)  # [b, n, t_img, d]
+            b, n, t_img, d = img_tokens.shape
+            tokens.append(img_tokens.reshape(b, n * t_img, d))
+            view_masks = jnp.stack([obs.image_masks[c] for c in embodiment.LOCAL_CAMERAS], 1)
+            masks.append(jnp.repeat(view_masks, t_img, axis=1))
         for images, image_masks in self._prefix_images(obs):
             img_tokens = self._siglip(images)  # [b, n, t_img, d]
             b, n, t_img, d = img_tokens.shape
@@ -457,6 +474,11 @@ class PanoVLA(nn.Module):
     def embed_pano(self, obs: Observation):
         """→ tokens [b, N_p, d_pano], input_mask [b, N_p], ar_mask [N_p] (PanoVLA only)."""
         cfg = self.config
+        if obs.pano_cells is not None:  # the frozen encoder's cells, pooled (a feature cache)
+            tokens = self.pano_adapter(None, pooled=obs.pano_cells)
+            n = tokens.shape[1]
+            input_mask = jnp.broadcast_to(obs.pano_mask[:, None], (tokens.shape[0], n))
+            return tokens, input_mask, jnp.arange(n) == 0
         if cfg.pano_features == "ours":
             features, _ = self.pano_encoder(obs.pano)  # [b, hf, wf, c]
         else:
@@ -601,6 +623,55 @@ class PanoVLAModel:
     def param_shapes(self) -> dict:
         """Parameter shapes without allocating (jax.ShapeDtypeStruct leaves)."""
         return jax.eval_shape(lambda r: self.init(r), jax.random.key(0))
+
+    def cacheable_features(self) -> dict[str, str]:
+        """What of an observation a feature cache can hold for this model, by Observation field:
+        "view_detections" with a keypoint local-view encoder, "pano_cells" with the panorama
+        expert on the panorama encoder ("ours"); each is valid only while the parameters it is
+        computed from (:meth:`feature_param_prefixes`) stay frozen."""
+        cfg = self.config
+        out = {}
+        if keypoint_encoder.is_variant(cfg.siglip_variant):
+            out["view_detections"] = "the keypoint encoder's detections of the local views"
+        if cfg.uses_pano_expert and cfg.pano_features == "ours":
+            out["pano_cells"] = "the panorama encoder's features, pooled by the token adapter"
+        return out
+
+    @staticmethod
+    def feature_param_prefixes(field: str) -> tuple[str, ...]:
+        """'/'-joined parameter paths (prefixes) a cached ``field`` is a function of."""
+        if field == "view_detections":
+            body = "PaliGemma/img/"
+            return tuple(body + n for n in ("conv_", "keypoint_maps/", "log_temperature"))
+        if field == "pano_cells":
+            return ("pano_encoder/",)
+        raise KeyError(f"no cacheable field {field!r}; known: view_detections, pano_cells")
+
+    def frozen_features(self, params: dict, observation: Observation, fields) -> dict:
+        """The cacheable ``fields`` (:meth:`cacheable_features`) of a pixel observation:
+        "view_detections" [b, n_cam, K, 3] (LOCAL_CAMERAS order), "pano_cells" [b, gh, gw, c].
+        Fed back as the observation's fields they give the same tokens as the pixels."""
+        known = self.cacheable_features()
+        unknown = [f for f in fields if f not in known]
+        if unknown:
+            raise ValueError(
+                f"{self.config.method} ({self.config.siglip_variant}) cannot cache {unknown}; "
+                f"it can cache {sorted(known) or 'nothing'}"
+            )
+
+        def run(mdl: PanoVLA):
+            out = {}
+            if "view_detections" in fields:
+                views = jnp.stack([observation.images[c] for c in embodiment.LOCAL_CAMERAS], 1)
+                b, n = views.shape[:2]
+                _, inter = mdl.PaliGemma.img(views.reshape(b * n, *views.shape[2:]))
+                out["view_detections"] = inter["detections"].reshape(b, n, -1, 3)
+            if "pano_cells" in fields:
+                features, _ = mdl.pano_encoder(observation.pano)
+                out["pano_cells"] = mdl.pano_adapter.pool(features)
+            return out
+
+        return nn.apply(run, self.module)({"params": params})
 
     def compute_loss(
         self,

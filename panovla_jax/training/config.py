@@ -56,6 +56,10 @@ class DataConfig:
     # epoch (a policy whose arm lags its close grasps the air; 0 / 1: uniform).
     close_frames: int = 0
     close_repeat: int = 1
+    # A directory for the frozen encoders' outputs per frame (data_pipeline.feature_cache),
+    # computed once and read in place of the pixels: a frozen keypoint encoder's detections,
+    # a frozen panorama encoder's pooled cells. "" encodes the pixels at every step.
+    feature_cache: str = ""
 
     def __post_init__(self):
         # Checked here, so that a misspelt name is a config error before a run starts.
@@ -66,6 +70,10 @@ class DataConfig:
             unknown = [n for n in getattr(self, field) if n not in names]
             if unknown:
                 raise ValueError(f"{unknown} are not among the names {list(names)}")
+        if self.feature_cache and self.augment:
+            raise ValueError(
+                "data.feature_cache holds the frames unaugmented: set data.augment=false with it"
+            )
         for frames, repeat in (("early_frames", "early_repeat"), ("close_frames", "close_repeat")):
             if getattr(self, frames) < 0 or getattr(self, repeat) < 1:
                 raise ValueError(

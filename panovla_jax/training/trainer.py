@@ -10,6 +10,7 @@ state) and the train state and loader state rebuilt from it in their shardings.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 
@@ -20,6 +21,7 @@ import optax
 from jax.sharding import Mesh
 
 from panovla_jax.models import encoder_checkpoint, pi05_weights
+from panovla_jax.models.observation import Observation
 from panovla_jax.models.panovla import PanoVLAModel
 from panovla_jax.training import checkpoint, freeze, sharding, train_state
 from panovla_jax.training.config import TrainConfig
@@ -75,6 +77,15 @@ class Trainer:
         rng_data = jax.random.key_data(jax.random.key(cfg.seed))
         if not (cfg.pretrained or cfg.pano_encoder or cfg.image_encoder):
             return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data)
+        return jax.jit(self._create, out_shardings=self.state_shardings)(
+            rng_data, self.initial_params()
+        )
+
+    def initial_params(self) -> dict:
+        """The fresh parameters init_state starts from, on the host: the model's init from the
+        seed, with the pretrained parts (π0.5, panorama and local-view encoders) laid over."""
+        cfg = self.config
+        rng_data = jax.random.key_data(jax.random.key(cfg.seed))
         init_rng = jax.random.split(jax.random.wrap_key_data(rng_data))[0]
         params = jax.device_get(jax.jit(self.model.init)(init_rng))
         if cfg.pretrained:
@@ -91,7 +102,70 @@ class Trainer:
                 params, cfg.image_encoder, cfg.model.siglip_variant
             )
             log.info("loaded the local-view encoder from %s", cfg.image_encoder)
-        return jax.jit(self._create, out_shardings=self.state_shardings)(rng_data, params)
+        return params
+
+    def feature_plan(self) -> tuple[dict, object]:
+        """What a feature cache (``data.feature_cache``) holds for this run: (spec, encode).
+
+        The fields are those the model can take in place of pixels
+        (PanoVLAModel.cacheable_features) whose parameters all stay frozen here; spec names
+        them with the input sizes, the encoders' architecture and a digest of those
+        parameters as training holds them (frozen_dtype applied), so the cached values are
+        the ones the model would compute. encode(samples) maps transformed samples (the
+        loader's, unbatched) to {field: np.ndarray [n, ...]}. ValueError naming the frozen
+        groups to add when no field qualifies.
+        """
+        cfg, model = self.config, self.model
+        params = self.initial_params()
+        flat = {"/".join(k): v for k, v in flax.traverse_util.flatten_dict(params).items()}
+        frozen = freeze.frozen_paths(params, cfg.frozen)
+        fields, digests, training = [], {}, {}
+        for field in model.cacheable_features():
+            prefixes = model.feature_param_prefixes(field)
+            used = [k for k in flat if k.startswith(prefixes)]
+            trains = [k for k in used if k not in frozen]
+            if trains:
+                training[field] = trains[0]
+                continue
+            fields.append(field)
+        if not fields:
+            why = "; ".join(f"{f} depends on {p}, which trains" for f, p in training.items())
+            raise ValueError(
+                f"data.feature_cache: nothing to cache for {cfg.model.method} with "
+                f"frozen={list(cfg.frozen)} ({why or 'no cacheable encoder'}); freeze the "
+                "encoders (frozen=siglip_body for a keypoint encoder, pano_encoder for PanoVLA's)"
+            )
+        if cfg.frozen_dtype:
+            dt = np.dtype(jax.numpy.dtype(cfg.frozen_dtype))
+            flat = {k: (np.asarray(v).astype(dt) if k in frozen else v) for k, v in flat.items()}
+        for field in fields:
+            digests[field] = _params_digest(flat, model.feature_param_prefixes(field))
+        m = cfg.model
+        spec = {
+            "fields": fields,
+            "image_size": list(m.image_size),
+            "pano_size": list(m.pano_size),
+            "siglip_variant": m.siglip_variant,
+            "pano_encoder_variant": m.pano_encoder_variant,
+            "pano_token_grid": list(m.pano_token_grid),
+            "pano_token_pooling": m.pano_token_pooling,
+            "pano_token_directions": m.pano_token_directions,
+            "hidden_cameras": list(getattr(cfg.data, "hidden_cameras", ())),
+            "digests": digests,
+        }
+        params_used = flax.traverse_util.unflatten_dict(
+            {tuple(k.split("/")): v for k, v in flat.items()}
+        )
+        run = jax.jit(lambda p, o: model.frozen_features(p, o, fields))
+
+        def encode(samples: list[dict]) -> dict[str, np.ndarray]:
+            obs = jax.tree.map(lambda *x: np.stack(x), *[s["observation"] for s in samples])
+            # The encoders read no prompt: an empty one completes the observation.
+            obs.setdefault("tokenized_prompt", np.zeros((len(samples), 1), np.int32))
+            obs.setdefault("tokenized_prompt_mask", np.zeros((len(samples), 1), bool))
+            return jax.device_get(run(params_used, Observation.from_dict(obs)))
+
+        return spec, encode
 
     def checkpoint_meta(self, step: int, loader_state, norm_stats: dict | None = None) -> dict:
         """The meta saved with a step: what resume and inference read back.
@@ -153,6 +227,17 @@ def _loader_state_to_json(state) -> dict:
 
 def _loader_state_from_json(obj: dict):
     return obj["bytes"].encode("utf-8") if "bytes" in obj else obj["json"]
+
+
+def _params_digest(flat_params: dict, prefixes: tuple[str, ...]) -> str:
+    """sha256 over the leaves ('/'-joined path → array) under any of ``prefixes``, in path
+    order: names, dtypes, shapes and bytes."""
+    h = hashlib.sha256()
+    for k in sorted(k for k in flat_params if k.startswith(prefixes)):
+        a = np.ascontiguousarray(np.asarray(flat_params[k]))
+        h.update(f"{k}|{a.dtype}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def build(config: TrainConfig, devices=None) -> Trainer:
