@@ -260,7 +260,12 @@ def _sampler(model: PanoVLAModel, num_steps: int, noise_scale: float):
 def _expected_sample(config: ModelConfig) -> dict:
     """Shapes and dtypes of one model sample (no batch axis), from the model's own fake input."""
     fake = jax.eval_shape(lambda: config.fake_observation(1))
-    fields = {f.name: getattr(fake, f.name) for f in dataclasses.fields(Observation)}
+    # The feature-cache fields stay None: a policy reads pixels and encodes them itself.
+    fields = {
+        f.name: getattr(fake, f.name)
+        for f in dataclasses.fields(Observation)
+        if getattr(fake, f.name) is not None
+    }
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape[1:], s.dtype), fields)
 
 
